@@ -1,0 +1,1 @@
+"""Baseline estimators; each depends on graphfuse contracts (Recording in, EstimateLog out)."""

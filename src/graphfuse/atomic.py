@@ -1,0 +1,49 @@
+"""Outputs are written to a temporary path beside the target and renamed into place: an interrupted run
+leaves the previous result intact and never a half-written file."""
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode())
+
+
+@contextlib.contextmanager
+def atomic_path(target: Path):
+    """Yield a not-yet-existing path with the same name as `target` inside a temporary folder beside it;
+    on success the result (file or directory) replaces `target`, on failure it is removed."""
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmpdir = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
+    try:
+        staged = tmpdir / target.name
+        yield staged
+        if not staged.exists():
+            raise FileNotFoundError(f"nothing was written to {staged}")
+        if target.is_dir() and not target.is_symlink():
+            old = tmpdir / (target.name + ".old")
+            os.replace(target, old)
+            os.replace(staged, target)
+        else:
+            os.replace(staged, target)
+    finally:
+        shutil.rmtree(tmpdir, ignore_errors=True)

@@ -1,0 +1,49 @@
+"""The `graphfuse` command line. Each command lives in its own module under graphfuse.commands with
+`add_parser(subparsers)` and `run(args) -> int`; this file only dispatches and turns errors into one line."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from graphfuse.errors import GraphfuseError
+
+# Command modules, in the order `graphfuse --help` lists them.
+COMMANDS = [
+    "graphfuse.commands.simulate",
+    "graphfuse.commands.info",
+    # "graphfuse.commands.run",
+]
+
+
+def one_line(e: BaseException) -> str:
+    return " ".join(str(e).split())
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="graphfuse", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in COMMANDS:
+        importlib.import_module(name).add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except GraphfuseError as e:
+        print(f"graphfuse {args.command}: error: {one_line(e)}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print(f"graphfuse {args.command}: interrupted; finished outputs were kept, nothing half-written", file=sys.stderr)
+        return 130
+    except (OSError, MemoryError) as e:
+        print(f"graphfuse {args.command}: error: {one_line(e)}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

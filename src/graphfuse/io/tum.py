@@ -1,0 +1,107 @@
+"""TUM trajectory files: one pose per line, `timestamp tx ty tz qx qy qz qw` (seconds, metres, unit quaternion
+[x y z w]), single-space separated, `#` comments. This is the format evo, rpg_trajectory_evaluation and the TUM
+RGB-D tools read.
+
+Writing is atomic (graphfuse.atomic): an interrupted export never leaves a half-written file. Timestamps are
+written with 9 decimals from the int64 nanoseconds, and read back exactly (string arithmetic, not float).
+"""
+from __future__ import annotations
+
+import io
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from graphfuse.atomic import atomic_write_text
+from graphfuse.errors import GraphfuseError
+from graphfuse.estimate_log import StateTable
+from graphfuse.recording import Topic
+from graphfuse.transforms import quat_from_rpy, quat_to_rpy
+
+HEADER = "# timestamp tx ty tz qx qy qz qw"
+
+
+@dataclass
+class TumTrajectory:
+    t: np.ndarray            # (N,) int64 ns
+    position: np.ndarray     # (N,3)
+    orientation: np.ndarray  # (N,4) [x y z w]
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+    @property
+    def pose(self) -> np.ndarray:
+        """(N,6) x y z roll pitch yaw, the EstimateLog pose layout."""
+        return np.hstack([self.position, quat_to_rpy(self.orientation).reshape(-1, 3)])
+
+
+def _stamp_text(t_ns: int) -> str:
+    sign = "-" if t_ns < 0 else ""
+    s, ns = divmod(abs(int(t_ns)), 1_000_000_000)
+    return f"{sign}{s}.{ns:09d}"
+
+
+def _parse_stamp(text: str) -> int:
+    """Seconds text -> int64 ns without float rounding ('12.5' -> 12_500_000_000); exponents fall back to float."""
+    if "e" in text.lower():
+        return int(round(float(text) * 1e9))
+    neg = text.startswith("-")
+    whole, _, frac = text.lstrip("+-").partition(".")
+    ns = int(whole or 0) * 1_000_000_000 + int((frac + "000000000")[:9] or 0)
+    return -ns if neg else ns
+
+
+def tum_text(t_ns, position, orientation) -> str:
+    t_ns = np.asarray(t_ns, np.int64)
+    position = np.asarray(position, float).reshape(-1, 3)
+    orientation = np.asarray(orientation, float).reshape(-1, 4)
+    if not (len(t_ns) == len(position) == len(orientation)):
+        raise GraphfuseError(f"TUM export: {len(t_ns)} stamps, {len(position)} positions and "
+                             f"{len(orientation)} orientations; expected equal counts")
+    out = io.StringIO()
+    out.write(HEADER + "\n")
+    for t, p, q in zip(t_ns, position, orientation):
+        # repr-precision floats: a reader gets back the same doubles.
+        out.write(" ".join([_stamp_text(t), *(repr(float(v)) for v in p), *(repr(float(v)) for v in q)]) + "\n")
+    return out.getvalue()
+
+
+def write_tum(path: str | os.PathLike, t_ns, position, orientation) -> None:
+    atomic_write_text(Path(path), tum_text(t_ns, position, orientation))
+
+
+def write_states_tum(path: str | os.PathLike, states: StateTable) -> None:
+    """Export an EstimateLog state table (x y z roll pitch yaw) as a TUM trajectory."""
+    pose = np.asarray(states.pose, float).reshape(-1, 6)
+    q = quat_from_rpy(pose[:, 3], pose[:, 4], pose[:, 5]).reshape(-1, 4)
+    write_tum(path, states.t, pose[:, :3], q)
+
+
+def write_odometry_tum(path: str | os.PathLike, topic: Topic) -> None:
+    """Export a nav_msgs/Odometry topic (e.g. /ground_truth/odom) as a TUM trajectory (header stamps)."""
+    write_tum(path, topic.stamp, topic["position"], topic["orientation"])
+
+
+def read_tum(path: str | os.PathLike) -> TumTrajectory:
+    t, pos, quat = [], [], []
+    with open(path, encoding="utf-8") as f:
+        for lineno, line in enumerate(f, 1):
+            line = line.strip()
+            if not line or line.startswith("#"):
+                continue
+            parts = line.split()
+            if len(parts) != 8:
+                raise GraphfuseError(f"{path}:{lineno}: expected 8 fields 'timestamp tx ty tz qx qy qz qw', "
+                                     f"found {len(parts)}")
+            try:
+                t.append(_parse_stamp(parts[0]))
+                vals = [float(v) for v in parts[1:]]
+            except ValueError:
+                raise GraphfuseError(f"{path}:{lineno}: fields must be numbers, found '{line}'") from None
+            pos.append(vals[:3])
+            quat.append(vals[3:])
+    return TumTrajectory(np.array(t, np.int64), np.array(pos, float).reshape(-1, 3),
+                         np.array(quat, float).reshape(-1, 4))

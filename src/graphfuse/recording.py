@@ -1,0 +1,116 @@
+"""Recording: a bag as columnar numpy arrays, one table per topic.
+
+Every topic has `stamp` (header stamp, int64 ns), `recv` (bag receive time, int64 ns) and `frame_id` (N,)
+and a dict `data` of columns whose first axis is the message index. Columns per message type:
+
+- nav_msgs/msg/Odometry: child_frame_id (N,) str, position (N,3), orientation (N,4) [x y z w],
+  pose_covariance (N,6,6), linear (N,3), angular (N,3), twist_covariance (N,6,6) (twist in child frame)
+- sensor_msgs/msg/Imu: orientation (N,4), orientation_covariance (N,3,3), angular_velocity (N,3),
+  angular_velocity_covariance (N,3,3), linear_acceleration (N,3), linear_acceleration_covariance (N,3,3)
+- sensor_msgs/msg/LaserScan: angle_min, angle_max, angle_increment, time_increment, scan_time, range_min,
+  range_max (N,); ranges, intensities (N,B) float32 (NaN-padded if beam counts differ); n_ranges,
+  n_intensities (N,) int
+- tf2_msgs/msg/TFMessage: one row per transform (not per message): msg_index (N,), child_frame_id (N,),
+  translation (N,3), rotation (N,4); stamp/frame_id are the transform's header (frame_id = parent)
+- geometry_msgs/msg/PoseWithCovarianceStamped: position, orientation, pose_covariance
+- geometry_msgs/msg/TwistWithCovarianceStamped: linear, angular, twist_covariance
+- geometry_msgs/msg/Vector3Stamped: vector (N,3)
+- diagnostic_msgs/msg/DiagnosticArray: one row per status: msg_index, level (int), name, message (str)
+
+REP-145: a covariance whose [0,0] element is -1 means "not provided"; arrays are kept as found.
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from graphfuse.transforms import TfTree, make_transform, quat_to_matrix
+
+TRUTH_PREFIX = "/ground_truth/"
+# Metadata keys an estimator may see; everything else (the scenario text with its true biases, the faults
+# that were injected, the seed) is truth: a real robot's estimator is not told either.
+INPUT_METADATA_KEYS = ("scenario_name", "source")
+
+
+@dataclass
+class Topic:
+    name: str
+    msgtype: str
+    stamp: np.ndarray
+    recv: np.ndarray
+    frame_id: np.ndarray
+    data: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.stamp.shape[0])
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        return self.data[key]
+
+    def select(self, mask_or_index) -> "Topic":
+        """A new Topic with the rows picked by a boolean mask or an index array (TF rows keep msg_index)."""
+        idx = np.asarray(mask_or_index)
+        return Topic(self.name, self.msgtype, self.stamp[idx], self.recv[idx], self.frame_id[idx],
+                     {k: v[idx] for k, v in self.data.items()})
+
+    def copy(self) -> "Topic":
+        return Topic(self.name, self.msgtype, self.stamp.copy(), self.recv.copy(), self.frame_id.copy(),
+                     {k: v.copy() for k, v in self.data.items()})
+
+    @property
+    def t(self) -> np.ndarray:
+        """Header stamps as float seconds (for maths only)."""
+        return self.stamp.astype(np.float64) * 1e-9
+
+
+@dataclass
+class Recording:
+    topics: dict[str, Topic] = field(default_factory=dict)
+    metadata: dict = field(default_factory=dict)
+    # What the reader could not use: one line per topic/type, e.g. "/foo (pkg/msg/Bar): 12 messages, unsupported type"
+    unused: list[str] = field(default_factory=list)
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.topics
+
+    def __getitem__(self, name: str) -> Topic:
+        return self.topics[name]
+
+    def copy(self) -> "Recording":
+        return Recording({k: v.copy() for k, v in self.topics.items()}, copy.deepcopy(self.metadata),
+                         list(self.unused))
+
+    def of_type(self, msgtype: str) -> list[Topic]:
+        return [t for t in self.topics.values() if t.msgtype == msgtype]
+
+    @property
+    def start_ns(self) -> int:
+        starts = [int(t.recv.min()) for t in self.topics.values() if len(t)]
+        return min(starts) if starts else 0
+
+    @property
+    def end_ns(self) -> int:
+        ends = [int(t.recv.max()) for t in self.topics.values() if len(t)]
+        return max(ends) if ends else 0
+
+    def static_tf(self) -> TfTree:
+        """The static TF tree from /tf_static (newest transform per parent/child pair)."""
+        tree = TfTree()
+        topic = self.topics.get("/tf_static")
+        if topic is None:
+            return tree
+        for i in np.argsort(topic.stamp, kind="stable"):
+            T = make_transform(topic["translation"][i], quat_to_matrix(topic["rotation"][i]))
+            tree.add(str(topic.frame_id[i]), str(topic["child_frame_id"][i]), T)
+        return tree
+
+    def split_truth(self) -> tuple["Recording", "Recording"]:
+        """(inputs, truth): ground-truth topics and truth-bearing metadata go to `truth` only."""
+        inputs = Recording({k: v for k, v in self.topics.items() if not k.startswith(TRUTH_PREFIX)},
+                           {k: copy.deepcopy(v) for k, v in self.metadata.items() if k in INPUT_METADATA_KEYS},
+                           list(self.unused))
+        truth = Recording({k: v for k, v in self.topics.items() if k.startswith(TRUTH_PREFIX)},
+                          copy.deepcopy(self.metadata), [])
+        return inputs, truth

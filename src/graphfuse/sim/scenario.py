@@ -1,0 +1,145 @@
+"""Scenario files (TOML): world, route, rover, sensors, slip episodes, seed — validated with clear errors.
+
+Units: SI; angles in scenario files are degrees only where the key says so (`angle_deg`, `mount_rpy_deg`).
+Noise densities are continuous-time (per sqrt(Hz)): the per-sample sigma is density * sqrt(rate).
+"""
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+from graphfuse.config import B, ConfigError, F, I, L, S, V, load_toml, validate
+
+SEGMENT = {
+    "kind": S(choices=("hold", "straight", "arc", "turn")),
+    "duration": F(0.0, min=0.0, help="hold: seconds"),
+    "distance": F(0.0, min=0.0, help="straight: metres (forward)"),
+    "speed": F(0.5, min=0.01, max=5.0, help="straight/arc: cruise speed m/s"),
+    "radius": F(1.0, min=0.05, help="arc: radius m"),
+    "angle_deg": F(0.0, min=-3600.0, max=3600.0, help="arc/turn: heading change, left positive"),
+    "angular_speed": F(0.5, min=0.01, max=6.0, help="turn: cruise yaw rate rad/s"),
+}
+
+MOUNT = {"mount_xyz": V(3, [0.0, 0.0, 0.0]), "mount_rpy_deg": V(3, [0.0, 0.0, 0.0])}
+
+SCHEMA = {
+    "name": S(),
+    "description": S(""),
+    "seed": I(0, min=0),
+    "start_time": F(1_700_000_000.0, min=1.0, help="bag clock at t=0, seconds"),
+    "world": {
+        "walls": L([], help="[[x1, y1, x2, y2], ...] line segments"),
+        "polygons": L([], help="[[[x, y], ...], ...] closed polygons"),
+        "landmarks": L([], help="[[x, y], ...] poles seen by the laser"),
+        "landmark_radius": F(0.05, min=0.001),
+    },
+    "route": {
+        "initial_hold": F(0.0, min=0.0, help="seconds stationary before the segments"),
+        "repeat": I(1, min=1, max=1000),
+        "max_accel": F(0.5, min=0.01, max=20.0),
+        "max_angular_accel": F(1.0, min=0.01, max=50.0),
+        "segment": [SEGMENT],
+    },
+    "rover": {
+        "wheel_base": F(0.5, min=0.05, max=5.0),
+        "wheel_radius": F(0.1, min=0.01, max=2.0),
+        "ticks_per_rev": I(4096, min=1, max=10_000_000),
+        "initial_pose": V(3, [0.0, 0.0, 0.0], help="x, y, yaw(rad) in map"),
+    },
+    "sensors": {
+        "wheel": {
+            "rate": F(50.0, min=1.0, max=1000.0),
+            "distance_noise": F(0.003, min=0.0, max=1.0,
+                                help="wheel travel error sigma per sqrt(m) travelled (var = k^2 |d|)"),
+            "delay": F(0.005, min=0.0, max=5.0), "delay_jitter": F(0.0, min=0.0, max=1.0),
+            "publish_tf": B(False, help="the wheel driver also publishes /tf odom->base_link"),
+        },
+        "imu": {
+            "rate": F(100.0, min=1.0, max=1000.0),
+            "gyro_noise_density": F(0.002, min=0.0, max=1.0),
+            "accel_noise_density": F(0.02, min=0.0, max=10.0),
+            "gyro_bias": V(3, [0.0, 0.0, 0.0], min=-1.0, max=1.0),
+            "accel_bias": V(3, [0.0, 0.0, 0.0], min=-5.0, max=5.0),
+            "gyro_bias_random_walk": F(0.0, min=0.0, max=0.1),
+            "accel_bias_random_walk": F(0.0, min=0.0, max=1.0),
+            "delay": F(0.002, min=0.0, max=5.0), "delay_jitter": F(0.0, min=0.0, max=1.0),
+            **MOUNT,
+        },
+        "laser": {
+            "enabled": B(True),
+            "rate": F(10.0, min=0.1, max=100.0),
+            "beams": I(360, min=2, max=10000),
+            "fov_deg": F(360.0, min=1.0, max=360.0),
+            "range_min": F(0.1, min=0.0), "range_max": F(20.0, min=0.1, max=1000.0),
+            "range_noise": F(0.01, min=0.0, max=1.0),
+            "delay": F(0.02, min=0.0, max=5.0), "delay_jitter": F(0.0, min=0.0, max=1.0),
+            **MOUNT,
+        },
+        "truth": {"rate": F(100.0, min=1.0, max=1000.0), "bias_rate": F(10.0, min=0.1, max=1000.0)},
+    },
+    "slip": [{"start": F(min=0.0), "end": F(min=0.0),
+              "left": F(1.0, min=0.0, max=10.0, help="wheel rotation / ground travel"),
+              "right": F(1.0, min=0.0, max=10.0)}],
+    "physics": {"rate": F(1000.0, min=1000.0, max=100000.0), "gravity": F(9.81, min=0.0, max=30.0)},
+    "faults": L([], help="faults applied after simulation (same parameters as `graphfuse fault`)"),
+}
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        out[k] = _merge(out.get(k, {}), v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_scenario(path: str | Path, overrides: dict | None = None) -> dict:
+    """Read and validate a scenario file; `overrides` (nested dict) is merged in before validation."""
+    path = Path(path)
+    doc = load_toml(path)
+    if overrides:
+        doc = _merge(doc, overrides)
+    sc = validate(doc, SCHEMA, str(path))
+    _check_consistency(sc, str(path))
+    sc["_file"] = path.name
+    return sc
+
+
+def _check_consistency(sc: dict, where: str) -> None:
+    phys = sc["physics"]["rate"]
+    for name in ("wheel", "imu", "laser", "truth"):
+        for key in ("rate", "bias_rate") if name == "truth" else ("rate",):
+            rate = sc["sensors"][name][key]
+            ratio = phys / rate
+            if abs(ratio - round(ratio)) > 1e-9:
+                raise ConfigError(f"{where}: sensors.{name}.{key}: expected a rate that divides physics.rate "
+                                  f"({phys:g} Hz), found {rate:g}")
+    if not sc["route"]["segment"]:
+        raise ConfigError(f"{where}: route.segment: expected at least one [[route.segment]], found none")
+    for i, seg in enumerate(sc["route"]["segment"]):
+        k = seg["kind"]
+        w = f"{where}: route.segment[{i}]"
+        if k == "hold" and seg["duration"] <= 0:
+            raise ConfigError(f"{w}.duration: expected > 0 for a hold, found {seg['duration']}")
+        if k == "straight" and seg["distance"] <= 0:
+            raise ConfigError(f"{w}.distance: expected > 0 for a straight, found {seg['distance']}")
+        if k in ("arc", "turn") and seg["angle_deg"] == 0:
+            raise ConfigError(f"{w}.angle_deg: expected a non-zero heading change for a {k}, found 0")
+    for i, w in enumerate(sc["world"]["walls"]):
+        if not (isinstance(w, list) and len(w) == 4 and all(isinstance(v, (int, float)) for v in w)):
+            raise ConfigError(f"{where}: world.walls[{i}]: expected [x1, y1, x2, y2], found {w!r}")
+    for i, poly in enumerate(sc["world"]["polygons"]):
+        if not (isinstance(poly, list) and len(poly) >= 3 and all(
+                isinstance(p, list) and len(p) == 2 and all(isinstance(v, (int, float)) for v in p) for p in poly)):
+            raise ConfigError(f"{where}: world.polygons[{i}]: expected at least 3 [x, y] points, found {poly!r}")
+    for i, p in enumerate(sc["world"]["landmarks"]):
+        if not (isinstance(p, list) and len(p) == 2 and all(isinstance(v, (int, float)) for v in p)):
+            raise ConfigError(f"{where}: world.landmarks[{i}]: expected [x, y], found {p!r}")
+    for i, s in enumerate(sc["slip"]):
+        if s["end"] <= s["start"]:
+            raise ConfigError(f"{where}: slip[{i}].end: expected > start ({s['start']}), found {s['end']}")
+    laser = sc["sensors"]["laser"]
+    if laser["range_max"] <= laser["range_min"]:
+        raise ConfigError(f"{where}: sensors.laser.range_max: expected > range_min, found {laser['range_max']}")
+    if any(abs(a) > 1e-9 for a in laser["mount_rpy_deg"][:2]):
+        raise ConfigError(f"{where}: sensors.laser.mount_rpy_deg: expected roll = pitch = 0 (a tilted 2D laser "
+                          f"is not modelled), found {laser['mount_rpy_deg']}")
