@@ -12,7 +12,11 @@ from graphfuse.errors import GraphfuseError
 COMMANDS = [
     "graphfuse.commands.simulate",
     "graphfuse.commands.info",
-    # "graphfuse.commands.run",
+    "graphfuse.commands.estimate",
+    "graphfuse.commands.fault",
+    "graphfuse.commands.check",
+    "graphfuse.commands.run",
+    "graphfuse.commands.report",
 ]
 
 

@@ -18,8 +18,10 @@ POSE_COV = "geometry_msgs/msg/PoseWithCovarianceStamped"
 TWIST_COV = "geometry_msgs/msg/TwistWithCovarianceStamped"
 VECTOR3 = "geometry_msgs/msg/Vector3Stamped"
 DIAG = "diagnostic_msgs/msg/DiagnosticArray"
+GRID = "nav_msgs/msg/OccupancyGrid"
+POSE_ARRAY = "geometry_msgs/msg/PoseArray"
 
-SUPPORTED = (ODOM, IMU, SCAN, TF, POSE_COV, TWIST_COV, VECTOR3, DIAG)
+SUPPORTED = (ODOM, IMU, SCAN, TF, POSE_COV, TWIST_COV, VECTOR3, DIAG, GRID, POSE_ARRAY)
 
 
 def stamp_ns(stamp) -> int:
@@ -187,8 +189,68 @@ class DiagnosticRows(_Rows):
             self.cols["message"].append(st.message)
 
 
+class OccupancyGridRows(_Rows):
+    """nav_msgs/OccupancyGrid: map_load_time (N,) int64 ns, resolution (N,), width, height (N,) int,
+    origin_position (N,3), origin_orientation (N,4), data (N, max H*W) int8 row-major (row 0 = origin row),
+    padded with -1 (unknown) when grids differ in size."""
+    columns = ("map_load_time", "resolution", "width", "height", "origin_position", "origin_orientation")
+
+    def __init__(self):
+        super().__init__()
+        self.grids: list[np.ndarray] = []
+
+    def add(self, m, recv_ns, index):
+        self._head(m.header, recv_ns)
+        info = m.info
+        c = self.cols
+        c["map_load_time"].append(stamp_ns(info.map_load_time))
+        c["resolution"].append(info.resolution)
+        c["width"].append(int(info.width))
+        c["height"].append(int(info.height))
+        c["origin_position"].append(_xyz(info.origin.position))
+        c["origin_orientation"].append(_xyzw(info.origin.orientation))
+        self.grids.append(np.asarray(m.data, np.int8).reshape(-1))
+
+    def topic(self, name, msgtype):
+        t = super().topic(name, msgtype)
+        for k in ("map_load_time", "width", "height"):     # exact ints (ns do not fit a float64)
+            t.data[k] = np.array(self.cols[k], np.int64).reshape(-1)
+        width = max((g.size for g in self.grids), default=0)
+        data = np.full((len(self.grids), width), -1, np.int8)
+        for k, g in enumerate(self.grids):
+            data[k, : g.size] = g
+        t.data["data"] = data
+        return t
+
+
+class PoseArrayRows(_Rows):
+    """geometry_msgs/PoseArray: n_poses (N,) int, position (N,P,3), orientation (N,P,4), NaN-padded to the
+    largest message."""
+    columns = ("n_poses",)
+
+    def __init__(self):
+        super().__init__()
+        self.poses: list[np.ndarray] = []
+
+    def add(self, m, recv_ns, index):
+        self._head(m.header, recv_ns)
+        self.cols["n_poses"].append(len(m.poses))
+        self.poses.append(np.array([_xyz(p.position) + _xyzw(p.orientation) for p in m.poses], float).reshape(-1, 7))
+
+    def topic(self, name, msgtype):
+        t = super().topic(name, msgtype)
+        t.data["n_poses"] = np.array(self.cols["n_poses"], np.int64).reshape(-1)
+        width = max((p.shape[0] for p in self.poses), default=0)
+        arr = np.full((len(self.poses), width, 7), np.nan)
+        for k, p in enumerate(self.poses):
+            arr[k, : p.shape[0]] = p
+        t.data["position"], t.data["orientation"] = arr[:, :, :3], arr[:, :, 3:]
+        return t
+
+
 ROWS = {ODOM: OdometryRows, IMU: ImuRows, SCAN: ScanRows, TF: TfRows, POSE_COV: PoseCovRows,
-        TWIST_COV: TwistCovRows, VECTOR3: Vector3Rows, DIAG: DiagnosticRows}
+        TWIST_COV: TwistCovRows, VECTOR3: Vector3Rows, DIAG: DiagnosticRows, GRID: OccupancyGridRows,
+        POSE_ARRAY: PoseArrayRows}
 # Types with several rows per message (grouped back by msg_index when written).
 GROUPED = (TF, DIAG)
 
@@ -230,7 +292,8 @@ class MessageBuilder:
             yield from self._grouped(topic)
             return
         make = {ODOM: self._odom, IMU: self._imu, SCAN: self._scan, POSE_COV: self._posecov,
-                TWIST_COV: self._twistcov, VECTOR3: self._vector3}[mt]
+                TWIST_COV: self._twistcov, VECTOR3: self._vector3, GRID: self._grid,
+                POSE_ARRAY: self._pose_array}[mt]
         for i in range(len(topic)):
             yield int(topic.recv[i]), make(topic, d, i)
 
@@ -275,6 +338,20 @@ class MessageBuilder:
     def _vector3(self, t, d, i):
         return self.T[VECTOR3](header=self.header(t.stamp[i], t.frame_id[i]), vector=self._v3(d["vector"][i]))
 
+    def _grid(self, t, d, i):
+        n = int(d["width"][i]) * int(d["height"][i])
+        info = self.T["nav_msgs/msg/MapMetaData"](
+            map_load_time=self.header(int(d["map_load_time"][i]), "").stamp, resolution=float(d["resolution"][i]),
+            width=int(d["width"][i]), height=int(d["height"][i]),
+            origin=self._pose(d["origin_position"][i], d["origin_orientation"][i]))
+        return self.T[GRID](header=self.header(t.stamp[i], t.frame_id[i]), info=info,
+                            data=np.ascontiguousarray(d["data"][i, :n], np.int8))
+
+    def _pose_array(self, t, d, i):
+        n = int(d["n_poses"][i])
+        return self.T[POSE_ARRAY](header=self.header(t.stamp[i], t.frame_id[i]), poses=[
+            self._pose(d["position"][i, k], d["orientation"][i, k]) for k in range(n)])
+
     def _grouped(self, topic: Topic):
         d = topic.data
         idx = d["msg_index"]
@@ -296,6 +373,6 @@ class MessageBuilder:
             else:
                 St = self.T["diagnostic_msgs/msg/DiagnosticStatus"]
                 msg = self.T[DIAG](header=self.header(topic.stamp[i0], topic.frame_id[i0]), status=[St(
-                    level=int(d["level"][k]).to_bytes(1, "little"), name=str(d["name"][k]),
+                    level=int(d["level"][k]), name=str(d["name"][k]),
                     message=str(d["message"][k]), hardware_id="", values=[]) for k in rows])
             yield int(topic.recv[i0]), msg

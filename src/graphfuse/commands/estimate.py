@@ -1,0 +1,74 @@
+"""`graphfuse estimate ESTIMATOR BAG -o OUT.mcap`: run one estimator on a bag; write its output bag
+(/odometry/filtered, /tf, /diagnostics) and its EstimateLog as OUT.npz beside it."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from graphfuse.errors import GraphfuseError
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("estimate", help="run an estimator on a bag; write the estimate bag and log",
+                              description=__doc__)
+    p.add_argument("estimator", help="estimator name (see the registry), e.g. ekf, ekf+bias")
+    p.add_argument("bag", help="input bag (ROS 1 .bag or rosbag2 folder)")
+    p.add_argument("--config", help="estimator config (for the EKF: robot_localization's parameter YAML)")
+    p.add_argument("--static-tf", action="append", default=[], metavar="'X Y Z YAW PITCH ROLL PARENT CHILD'",
+                   help="a static transform the bag lacks (static_transform_publisher's order); repeatable")
+    p.add_argument("--static-tf-file", help="a file of such lines ('#' starts a comment)")
+    p.add_argument("-o", "--output", required=True, help="output bag path (rosbag2 MCAP folder); the log goes "
+                                                          "to the same name with .npz")
+    p.set_defaults(func=run)
+
+
+def _static_tf_lines(args) -> list[str]:
+    lines = list(args.static_tf)
+    if args.static_tf_file:
+        f = Path(args.static_tf_file)
+        if not f.is_file():
+            raise GraphfuseError(f"{f}: no such static-TF file")
+        for k, line in enumerate(f.read_text().splitlines(), 1):
+            line = line.split("#", 1)[0].strip()
+            if line:
+                from graphfuse.transforms import parse_static_tf
+                parse_static_tf(line, where=f"{f}:{k}")      # fail early, naming the line
+                lines.append(line)
+    return lines
+
+
+def run(args) -> int:
+    from graphfuse import registry
+    from graphfuse.io.bag import read_bag
+    from graphfuse.io.estimate_bag import write_estimate_bag
+
+    estimator = registry.get(args.estimator)
+    config = estimator.load_config(args.config, static_tf=_static_tf_lines(args))
+    recording = read_bag(args.bag)
+    for line in recording.unused:
+        print(f"graphfuse estimate: note: {line}", file=sys.stderr)
+    tf = recording.topics.get("/tf")
+    if tf is not None and len(tf):
+        pairs = {(str(a), str(b)) for a, b in zip(tf.frame_id, tf["child_frame_id"])}
+        base = getattr(getattr(config, "params", None), "base_link_frame", "base_link")
+        owners = sorted(f"{a} -> {b}" for a, b in pairs if b == base)
+        if owners:
+            print(f"graphfuse estimate: warning: the input already publishes /tf {', '.join(owners)}; the output's "
+                  f"/tf is the estimator's only (a second publisher would be a competing-TF fault)", file=sys.stderr)
+    log = registry.run_estimator(args.estimator, recording, config)
+    out = Path(args.output)
+    inputs, _ = recording.split_truth()
+    write_estimate_bag(log, out, inputs)
+    npz = out.with_suffix(".npz") if out.suffix else out.parent / (out.name + ".npz")
+    log.save(npz)
+    errors = int(np.sum(log.diagnostics.level >= 2))
+    warns = int(np.sum(log.diagnostics.level == 1))
+    print(f"{args.estimator}: {len(log.states)} states, {len(log.innovations)} innovations "
+          f"({int(np.sum(~log.innovations.accepted))} rejected), {warns} warnings, {errors} errors; "
+          f"wrote {out} and {npz}")
+    for lvl, src, msg in zip(log.diagnostics.level, log.diagnostics.source, log.diagnostics.message):
+        if lvl >= 2:
+            print(f"graphfuse estimate: error: {msg}", file=sys.stderr)
+    return 0

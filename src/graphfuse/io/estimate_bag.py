@@ -1,0 +1,62 @@
+"""An EstimateLog as a bag a ROS user can open: /odometry/filtered, /tf (world -> base_link), /diagnostics.
+
+Estimator-agnostic (the EKF and the smoother share it). /odometry/filtered is nav_msgs/Odometry with the pose
+and its covariance in the log's world frame and the twist in base_link; /tf carries the one world -> base_link
+transform per state (this output is its only owner); /diagnostics has one DiagnosticArray per diagnostic row.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from graphfuse.estimate_log import EstimateLog
+from graphfuse.io.messages import DIAG, ODOM, TF
+from graphfuse.recording import Recording, Topic
+from graphfuse.transforms import quat_from_rpy
+
+
+def _strs(n: int, s: str) -> np.ndarray:
+    return np.array([s] * n, dtype=str) if n else np.zeros(0, dtype=str)
+
+
+def estimate_log_to_recording(log: EstimateLog) -> Recording:
+    st = log.states
+    n = len(st)
+    q = quat_from_rpy(st.pose[:, 3], st.pose[:, 4], st.pose[:, 5]).reshape(n, 4)
+    twist = np.nan_to_num(st.twist, nan=0.0)
+    # REP-145: a twist the estimator does not estimate is "not provided" (-1 in the first element).
+    twist_cov = st.twist_cov.copy()
+    missing = ~np.isfinite(twist_cov).all(axis=(1, 2))
+    twist_cov[missing] = 0.0
+    twist_cov[missing, 0, 0] = -1.0
+    odom = Topic("/odometry/filtered", ODOM, st.t.copy(), st.t.copy(), _strs(n, log.frame), {
+        "child_frame_id": _strs(n, log.base_frame), "position": st.pose[:, :3].copy(), "orientation": q,
+        "pose_covariance": st.pose_cov.copy(), "linear": twist[:, :3].copy(), "angular": twist[:, 3:].copy(),
+        "twist_covariance": twist_cov})
+    tf = Topic("/tf", TF, st.t.copy(), st.t.copy(), _strs(n, log.frame), {
+        "msg_index": np.arange(n, dtype=np.int64), "child_frame_id": _strs(n, log.base_frame),
+        "translation": st.pose[:, :3].copy(), "rotation": q.copy()})
+    d = log.diagnostics
+    m = len(d)
+    diag = Topic("/diagnostics", DIAG, d.t.copy(), d.t.copy(), _strs(m, ""), {
+        "msg_index": np.arange(m, dtype=np.int64), "level": d.level.astype(np.int64),
+        "name": np.array([f"{log.estimator}: {s}" for s in d.source], dtype=str) if m else np.zeros(0, str),
+        "message": d.message.astype(str)})
+    topics = {"/odometry/filtered": odom, "/tf": tf}
+    if m:
+        topics["/diagnostics"] = diag
+    return Recording(topics, {"estimator": log.estimator, "frame": log.frame, "base_frame": log.base_frame})
+
+
+def write_estimate_bag(log: EstimateLog, path: str | Path, inputs: Recording | None = None) -> Path:
+    """Write the estimate bag (atomically). With `inputs`, its /tf_static is copied so the output stands alone."""
+    from graphfuse.io.bag import write_bag
+
+    rec = estimate_log_to_recording(log)
+    if inputs is not None:
+        if "/tf_static" in inputs:
+            rec.topics["/tf_static"] = inputs["/tf_static"].copy()
+        if inputs.metadata:
+            rec.metadata["inputs"] = {k: v for k, v in inputs.metadata.items()}
+    return write_bag(rec, path)

@@ -1,0 +1,315 @@
+"""The rover smoother: one keyframe at a time, factors from wheels and IMU, solved by iSAM2, a fixed-lag
+smoother or (offline) batch Levenberg-Marquardt.
+
+Online estimate = the newest keyframe right after its update (causal: it uses only data stamped up to the
+keyframe). Smoothed estimate = every keyframe in the final solution (iSAM2, batch) or each keyframe as it
+leaves the fixed-lag window. Marginals are converted from GTSAM's body tangent space to the EstimateLog's
+world frame (graphfuse.transforms.body_to_world_pose_covariance).
+
+The graph's innovation: each new wheel factor's residual at insertion, evaluated at the IMU prediction of
+the new keyframe, with S = the wheel factor's covariance + the preintegration covariance (yaw, x, y): the
+previous keyframe's own uncertainty cancels to first order in a relative measurement; the bias uncertainty
+over one keyframe interval is neglected.
+"""
+from __future__ import annotations
+
+import time
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, V, X
+
+from graphfuse.estimate_log import (OK, WARN, DiagnosticRecorder, EstimateLog, InnovationRecorder,
+                                    StateRecorder)
+from graphfuse.recording import Recording
+from graphfuse.smoother import factors
+from graphfuse.smoother.config import load_smoother_config
+from graphfuse.smoother.inputs import (detect_topics, imu_samples, imu_stream, integrate_twist,
+                                       wheel_stream)
+from graphfuse.transforms import body_to_world_pose_covariance, matrix_to_rpy, parse_static_tf
+
+COVERED = 0.9   # fraction of a keyframe interval a sensor must cover for its factor to be added
+
+
+class Isam2Backend:
+    def __init__(self, cfg):
+        s = cfg["solver"]
+        p = gtsam.ISAM2Params()
+        p.setFactorization("QR")            # Cholesky refuses the weakly excited bias directions (notes)
+        p.setRelinearizeThreshold(s["relinearize_threshold"])
+        p.relinearizeSkip = s["relinearize_skip"]
+        self.isam = gtsam.ISAM2(p)
+        self.solver_s = 0.0
+
+    def update(self, graph, values, stamps):
+        t = time.perf_counter()
+        self.isam.update(graph, values)
+        self.solver_s += time.perf_counter() - t
+
+    def pose(self, k):
+        return self.isam.calculateEstimatePose3(X(k))
+
+    def velocity(self, k):
+        return self.isam.calculateEstimateVector(V(k))
+
+    def bias(self, k):
+        return self.isam.calculateEstimateConstantBias(B(k))
+
+    def marginal(self, key):
+        t = time.perf_counter()
+        m = self.isam.marginalCovariance(key)
+        self.solver_s += time.perf_counter() - t
+        return m
+
+    def smoothed(self, n):
+        est = self.isam.calculateEstimate()
+        return [(est.atPose3(X(k)), est.atVector(V(k)), est.atConstantBias(B(k)),
+                 self.marginal(X(k)), self.marginal(B(k))) for k in range(n)]
+
+
+class FixedLagBackend(Isam2Backend):
+    def __init__(self, cfg):
+        s = cfg["solver"]
+        p = gtsam.ISAM2Params()
+        p.setFactorization("QR")
+        p.setRelinearizeThreshold(s["relinearize_threshold"])
+        p.relinearizeSkip = s["relinearize_skip"]
+        self.isam = gtsam.IncrementalFixedLagSmoother(s["lag"], p)
+        self.lag = s["lag"]
+        self.dt = 1.0 / cfg["keyframes"]["rate"]
+        self.solver_s = 0.0
+        self.stamps: dict[int, float] = {}
+        self.leaving: dict[int, tuple] = {}
+        self.next_out = 0
+
+    def update(self, graph, values, stamps):
+        t = time.perf_counter()
+        self.isam.update(graph, values, stamps)
+        self.solver_s += time.perf_counter() - t
+        for key, ts in stamps.items():
+            if gtsam.Symbol(key).chr() == ord("x"):
+                self.stamps[gtsam.Symbol(key).index()] = ts
+        # Record each keyframe just before an update marginalises it (keys older than about newest - lag go;
+        # one keyframe of margin because the boundary is inclusive):
+        # that is its fixed-lag smoothed estimate.
+        newest = max(self.stamps.values())
+        while self.next_out in self.stamps and self.stamps[self.next_out] < newest + 2 * self.dt - self.lag:
+            k = self.next_out
+            self.leaving[k] = (self.pose(k), self.velocity(k), self.bias(k), self.marginal(X(k)), self.marginal(B(k)))
+            self.next_out += 1
+
+    def smoothed(self, n):
+        out = [self.leaving[k] for k in range(min(self.next_out, n))]
+        for k in range(self.next_out, n):
+            out.append((self.pose(k), self.velocity(k), self.bias(k), self.marginal(X(k)), self.marginal(B(k))))
+        return out
+
+
+class BatchBackend:
+    """Offline reference: collect everything, solve once with Levenberg-Marquardt."""
+
+    def __init__(self, cfg):
+        self.graph = gtsam.NonlinearFactorGraph()
+        self.values = gtsam.Values()
+        self.solver_s = 0.0
+        self.result = None
+
+    def update(self, graph, values, stamps):
+        self.graph.push_back(graph)
+        self.values.insert(values)
+
+    # While collecting, the "estimate" is the initial guess (dead reckoning); batch has no online estimate.
+    def pose(self, k):
+        return self.values.atPose3(X(k))
+
+    def velocity(self, k):
+        return self.values.atVector(V(k))
+
+    def bias(self, k):
+        return self.values.atConstantBias(B(k))
+
+    def marginal(self, key):
+        return None
+
+    def smoothed(self, n):
+        t = time.perf_counter()
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(100)
+        self.result = gtsam.LevenbergMarquardtOptimizer(self.graph, self.values, params).optimize()
+        marg = gtsam.Marginals(self.graph, self.result)
+        out = [(self.result.atPose3(X(k)), self.result.atVector(V(k)), self.result.atConstantBias(B(k)),
+                marg.marginalCovariance(X(k)), marg.marginalCovariance(B(k))) for k in range(n)]
+        self.solver_s += time.perf_counter() - t
+        return out
+
+
+BACKENDS = {"isam2": Isam2Backend, "fixed_lag": FixedLagBackend, "batch": BatchBackend}
+
+
+def _state_row(pose: gtsam.Pose3, vel, bias, cov_x, cov_b, omega_body):
+    R = pose.rotation().matrix()
+    rpy = matrix_to_rpy(R)
+    p = np.asarray(pose.translation())
+    twist = np.concatenate([R.T @ np.asarray(vel), omega_body])
+    pose_cov = body_to_world_pose_covariance(R, rpy, cov_x) if cov_x is not None else np.full((6, 6), np.nan)
+    bias_cov = np.asarray(cov_b) if cov_b is not None else np.full((6, 6), np.nan)
+    return np.concatenate([p, rpy]), pose_cov, twist, None, np.asarray(bias.vector()), bias_cov
+
+
+def run_smoother(inputs: Recording, cfg: dict, name: str = "smoother") -> EstimateLog:
+    wall0 = time.perf_counter()
+    diag = []
+    tf = inputs.static_tf()
+    for text in cfg.get("_static_tf", []):
+        parent, child, T = parse_static_tf(text)
+        tf.add(parent, child, T)
+    odom_name, imu_name, notes = detect_topics(inputs, cfg["topics"]["odom"], cfg["topics"]["imu"])
+    firsts = [int(inputs[n].stamp.min()) for n in (odom_name, imu_name) if n and len(inputs[n])]
+    t0 = min(firsts)
+    wheel = wheel_stream(inputs, odom_name, cfg["wheel"], t0, diag) if odom_name else None
+    base = wheel.child if wheel else "base_link"
+    imu = imu_stream(inputs, imu_name, cfg["imu"], base, tf, t0, diag) if imu_name else None
+    streams = [s for s in (wheel, imu) if s is not None and s.t.size]
+    t_start = max(s.t[0] for s in streams)
+    t_end = max(s.t[-1] for s in streams)
+    dt = 1.0 / cfg["keyframes"]["rate"]
+    n_kf = int(np.floor((t_end - t_start) / dt + 1e-9)) + 1
+    params = factors.imu_params(imu, cfg) if imu else None
+    backend = BACKENDS[cfg["solver"]["kind"]](cfg)
+    states, innov, dlog = StateRecorder(), InnovationRecorder(), DiagnosticRecorder()
+    for t_ns, level, src, msg in diag:
+        dlog.add(t_ns, level, src, msg)
+    for n in notes:
+        dlog.add(t0, OK, name, n)
+    stamp_ns = lambda ts: t0 + int(round(ts * 1e9))  # noqa: E731
+    R_bi = imu.body_T_imu[:3, :3] if imu else np.eye(3)
+
+    def omega_body(t_kf, bias):
+        if imu is not None:
+            i = max(np.searchsorted(imu.t, t_kf, side="right") - 1, 0)
+            return R_bi @ (imu.gyro[i] - np.asarray(bias.gyroscope()))
+        if wheel is not None:
+            j = min(np.searchsorted(wheel.t, t_kf), wheel.t.size - 1)
+            return np.array([0.0, 0.0, wheel.twist[j, 2]])
+        return np.zeros(3)
+
+    # Keyframe 0: priors. The initial velocity comes from the wheels when they are there.
+    v0 = np.zeros(3)
+    if wheel is not None:
+        j = min(np.searchsorted(wheel.t, t_start), wheel.t.size - 1)
+        v0 = np.array([wheel.twist[j, 0], wheel.twist[j, 1], 0.0])
+    values = gtsam.Values()
+    values.insert(X(0), gtsam.Pose3())
+    values.insert(V(0), v0)
+    values.insert(B(0), gtsam.imuBias.ConstantBias())
+    backend.update(factors.priors(cfg, v0), values, {X(0): t_start, V(0): t_start, B(0): t_start})
+    nav_prev = gtsam.NavState(backend.pose(0), backend.velocity(0))
+    bias_prev = backend.bias(0)
+    every = cfg["solver"]["marginals_every"]
+    last_cov = (None, None)
+    cov_v = np.zeros((3, 3))          # world-frame velocity marginal of the newest keyframe
+
+    def log_online(k, t_kf):
+        nonlocal last_cov, cov_v
+        if k % every == 0 or k == n_kf - 1:
+            last_cov = (backend.marginal(X(k)), backend.marginal(B(k)))
+            mv = backend.marginal(V(k))
+            cov_v = np.zeros((3, 3)) if mv is None else np.asarray(mv)
+        row = _state_row(nav_prev.pose(), nav_prev.velocity(), bias_prev, *last_cov, omega_body(t_kf, bias_prev))
+        states.add(stamp_ns(t_kf), *row)
+
+    log_online(0, t_start)
+    imu_was, wheel_was = imu is not None, wheel is not None
+    gap_start = {"imu": None, "wheel": None}
+    for k in range(1, n_kf):
+        a, b = t_start + (k - 1) * dt, t_start + k * dt
+        graph = gtsam.NonlinearFactorGraph()
+        pred, pim = None, None
+        samples, imu_cov = imu_samples(imu, a, b, cfg["imu"]["timeout"]) if imu else ([], 0.0)
+        imu_ok = imu_cov >= COVERED * dt
+        if imu_ok:
+            pim = gtsam.PreintegratedCombinedMeasurements(params, bias_prev)
+            for gyro, acc, h in samples:
+                pim.integrateMeasurement(acc, gyro, h)
+            graph.add(factors.imu_factor(k, pim))
+            pred = pim.predict(nav_prev, bias_prev)
+        else:
+            for f in factors.imu_missing_factors(k, dt, cfg):
+                graph.add(f)
+        if wheel is not None:
+            delta, P, wheel_cov = integrate_twist(wheel, a, b, cfg["wheel"]["timeout"])
+        else:
+            delta, P, wheel_cov = None, None, 0.0
+        wheel_ok = wheel_cov >= COVERED * dt
+        if wheel_ok:
+            cov6 = factors.wheel_covariance6(delta, P, cfg)
+            wf = factors.wheel_factor(k, delta, cov6, cfg)
+            graph.add(wf)
+            guess = pred.pose() if pred is not None else nav_prev.pose().compose(wf.measured())
+            if pred is not None and cfg["solver"]["kind"] != "batch":   # batch has no insertion-time estimate
+                probe = gtsam.Values()
+                probe.insert(X(k - 1), nav_prev.pose())
+                probe.insert(X(k), pred.pose())
+                e = np.asarray(wf.unwhitenedError(probe))[[2, 3, 4]]
+                # S: wheel noise + preintegration noise + the previous velocity's uncertainty over dt (body xy)
+                R_prev = nav_prev.pose().rotation().matrix()
+                S = cov6[2:5, 2:5] + np.asarray(pim.preintMeasCov())[np.ix_([2, 3, 4], [2, 3, 4])]
+                S[1:, 1:] += dt * dt * (R_prev.T @ cov_v @ R_prev)[:2, :2]
+                innov.add(stamp_ns(b), odom_name, ("yaw", "x", "y"), e, S, True)
+        else:
+            graph.add(factors.planar_only_factor(k, cfg))
+            guess = pred.pose() if pred is not None else nav_prev.pose()
+        if pred is not None:
+            v_guess = pred.velocity()
+        elif wheel_ok:
+            v_guess = guess.rotation().matrix() @ np.array([delta[0] / dt, delta[1] / dt, 0.0])
+        else:
+            v_guess = nav_prev.velocity()
+        for sensor, ok, was in (("imu", imu_ok, imu_was), ("wheel", wheel_ok, wheel_was)):
+            topic = imu_name if sensor == "imu" else odom_name
+            if topic is None:
+                continue
+            if was and not ok:
+                gap_start[sensor] = a
+                other = "wheel factors alone" if sensor == "imu" else "IMU factors alone"
+                dlog.add(stamp_ns(a), WARN, topic, f"{sensor} data missing from t={a:.2f} s: {other}")
+            elif ok and not was and gap_start[sensor] is not None:
+                dlog.add(stamp_ns(b), OK, topic, f"{sensor} data back after {b - gap_start[sensor]:.2f} s"
+                         + (": bias re-estimated from here" if sensor == "imu" else ""))
+        imu_was, wheel_was = imu_ok, wheel_ok
+        values = gtsam.Values()
+        values.insert(X(k), guess)
+        values.insert(V(k), np.asarray(v_guess))
+        values.insert(B(k), bias_prev)
+        backend.update(graph, values, {X(k): b, V(k): b, B(k): b})
+        nav_prev = gtsam.NavState(backend.pose(k), backend.velocity(k))
+        bias_prev = backend.bias(k)
+        log_online(k, b)
+    smoothed = StateRecorder()
+    for k, (pose, vel, bias, cx, cb) in enumerate(backend.smoothed(n_kf)):
+        t_kf = t_start + k * dt
+        smoothed.add(stamp_ns(t_kf), *_state_row(pose, vel, bias, cx, cb, omega_body(t_kf, bias)))
+    smoothed_table = smoothed.build()
+    online = states.build() if cfg["solver"]["kind"] != "batch" else smoothed_table
+    meta = {"solver": cfg["solver"]["kind"], "keyframes": n_kf, "odom_topic": odom_name, "imu_topic": imu_name,
+            "wall_s": time.perf_counter() - wall0, "solver_s": backend.solver_s, "config": cfg.get("_path"),
+            "imu_noise_density": [imu.gyro_density, imu.acc_density] if imu else None,
+            "online_is_causal": cfg["solver"]["kind"] != "batch", "notes": notes}
+    return EstimateLog(name, wheel.frame if wheel else "odom", base, online, innov.build(), dlog.build(),
+                       smoothed_table, meta)
+
+
+class SmootherEstimator:
+    """Registry entry: `load_config(path, static_tf=(), **dotted_overrides)` then `run(inputs, config)`."""
+
+    def __init__(self, name: str, solver: str):
+        self.name, self.solver = name, solver
+
+    def load_config(self, path: str | None = None, static_tf=(), **options):
+        options.setdefault("solver.kind", self.solver)
+        cfg = load_smoother_config(path, **options)
+        cfg["_static_tf"] = list(static_tf)
+        return cfg
+
+    def run(self, inputs: Recording, config) -> EstimateLog:
+        return run_smoother(inputs, config, self.name)

@@ -1,0 +1,148 @@
+"""The GTSAM smoother on fixed scenarios: bias recovery, consistency, solver agreement, dropout, real data."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import scenario_path
+
+from graphfuse import registry
+from graphfuse.faults import apply_faults
+from graphfuse.io.bag import read_bag
+from graphfuse.metrics import (chi2_band, evaluate_states, nees_over_runs, truth_from_recording)
+from graphfuse.sim import load_scenario, simulate
+
+BIAS_FREE = {"sensors": {"imu": {"gyro_bias": [0.0, 0.0, 0.0]}}}
+
+
+def run(name, rec, **options):
+    est = registry.get(name)
+    return registry.run_estimator(name, rec, est.load_config(None, **options))
+
+
+@pytest.fixture(scope="module")
+def sts():
+    return simulate(load_scenario(scenario_path("straight_turn_straight")))
+
+
+@pytest.fixture(scope="module")
+def sts_logs(sts):
+    return {name: run(name, sts) for name in ("smoother", "smoother-fixed-lag", "smoother-batch", "ekf")}
+
+
+def test_gyro_bias_recovered_within_3_sigma(sts_logs):
+    s = sts_logs["smoother"].states
+    bz, sz = s.bias[-1, 5], np.sqrt(s.bias_cov[-1, 5, 5])
+    assert sz < 0.003, f"gyro-z bias sigma {sz:.4f} rad/s"
+    assert abs(bz - 0.01) < 3 * sz, f"gyro-z bias {bz:.4f} +- {sz:.4f}, truth 0.01"
+    # during the first, stationary seconds the bias is not yet known: its sigma must shrink over the run
+    assert np.sqrt(s.bias_cov[0, 5, 5]) > 5 * sz
+
+
+def test_heading_after_turn_beats_the_plain_ekf(sts, sts_logs):
+    truth = truth_from_recording(sts.split_truth()[1])
+    err = {}
+    for name in ("smoother", "ekf"):
+        m = evaluate_states(sts_logs[name].states, truth)
+        err[name] = abs(m.heading.final)
+    assert err["smoother"] < err["ekf"], err
+    assert err["smoother"] < 0.05
+
+
+def test_online_nees_in_band_over_20_seeds():
+    """Bias-free nominal data, 20 seeds. While the rover is parked at the origin (first 5 s) estimate and truth
+    both sit exactly on the prior, so the error is identically zero: those steps carry no consistency
+    information and are left out. Over the drive the 20-run average NEES must lie in its 95% band on average
+    and on most steps, and must never be above it (overconfidence is the failure that matters)."""
+    sc = load_scenario(scenario_path("straight_turn_straight"), overrides=BIAS_FREE)
+    series, t = [], None
+    for seed in range(20):
+        rec = simulate(sc, seed=seed)
+        log = run("smoother", rec)
+        m = evaluate_states(log.states, truth_from_recording(rec.split_truth()[1]))
+        series.append(m.series["nees"])
+        t = (m.series["t"] - m.series["t"][0]) / 1e9
+    n = min(len(s) for s in series)
+    driving = t[:n] > 5.5
+    runs = nees_over_runs([s[:n][driving] for s in series], dof=3)
+    lo, hi = runs.band
+    assert (lo, hi) == pytest.approx(chi2_band(3, 20))
+    assert lo < runs.mean < hi, f"mean NEES {runs.mean:.2f} outside the 20-run band [{lo:.2f}, {hi:.2f}]"
+    assert runs.fraction_in_band > 0.7, f"only {runs.fraction_in_band:.2f} of steps in band"
+    assert np.nanmax(runs.mean_nees) < hi, "the smoother is overconfident somewhere on the drive"
+
+
+def test_fixed_lag_and_isam2_agree_on_the_last_keyframe(sts_logs):
+    a, b = sts_logs["smoother"].states, sts_logs["smoother-fixed-lag"].states
+    assert np.array_equal(a.t, b.t)
+    sig = np.sqrt(np.diag(a.pose_cov[-1]))
+    diff = np.abs(a.pose[-1] - b.pose[-1])
+    for i in (0, 1, 5):
+        assert diff[i] < sig[i], f"component {i}: |diff| {diff[i]:.4f} vs sigma {sig[i]:.4f}"
+
+
+def test_batch_and_isam2_agree_on_the_smoothed_trajectory(sts_logs):
+    a, b = sts_logs["smoother"].smoothed, sts_logs["smoother-batch"].smoothed
+    assert np.array_equal(a.t, b.t)
+    sig = np.sqrt(np.diagonal(b.pose_cov, axis1=1, axis2=2))
+    d = np.abs(a.pose - b.pose)
+    for i in (0, 1, 5):
+        assert np.max(d[:, i] / sig[:, i]) < 0.5, f"component {i}: max |diff|/sigma {np.max(d[:, i] / sig[:, i]):.2f}"
+    np.testing.assert_allclose(a.bias[-1, 5], b.bias[-1, 5], atol=0.5 * np.sqrt(b.bias_cov[-1, 5, 5]))
+
+
+def test_imu_dropout_grows_sigma_and_recovers(sts):
+    rec = apply_faults(sts, [{"kind": "dropout", "topic": "/imu/data", "start": 12.0, "end": 22.0}])
+    log = run("smoother", rec)
+    s = log.states
+    t = (s.t - s.t[0]) / 1e9
+    sig_yaw = np.sqrt(s.pose_cov[:, 5, 5])
+    before, end_gap, after = (np.searchsorted(t, x) for x in (11.9, 21.9, 33.0))
+    assert sig_yaw[end_gap] > 1.5 * sig_yaw[before], (sig_yaw[before], sig_yaw[end_gap])
+    msgs = " | ".join(log.diagnostics.message)
+    assert "imu data missing" in msgs and "imu data back" in msgs, msgs
+    # after the IMU returns the bias state is informed again: its sigma shrinks from the end of the gap
+    sb = np.sqrt(s.bias_cov[:, 5, 5])
+    assert sb[after] < sb[end_gap]
+    m = evaluate_states(s, truth_from_recording(rec.split_truth()[1]))
+    assert abs(m.heading.final) < 0.1
+
+
+@pytest.mark.parametrize("fault", [
+    {"kind": "imu-sign", "axis": "z"},
+    {"kind": "time-offset", "topic": "/imu/data", "offset": 0.1},
+    {"kind": "dropout", "topic": "/wheel/odom", "start": 10.0, "end": 15.0},
+    {"kind": "covariance", "topic": "/imu/data", "mode": "zero"},
+    {"kind": "wheel-slip", "start": 8.0, "end": 10.0},
+])
+def test_faults_never_break_the_solver(sts, fault):
+    rec = apply_faults(sts, [fault], seed=1)
+    log = run("smoother", rec)
+    assert len(log.states) == 347
+    assert np.all(np.isfinite(log.states.pose))
+
+
+def test_time_offset_shows_up_in_the_wheel_innovations(sts, sts_logs):
+    """A +100 ms IMU clock error is not absorbed: the wheel-vs-IMU yaw innovations during the turn grow."""
+    off = run("smoother", apply_faults(sts, [{"kind": "time-offset", "topic": "/imu/data", "offset": 0.1}]))
+    nominal = sts_logs["smoother"].innovations
+    assert np.mean(off.innovations.nis) > 1.5 * np.mean(nominal.nis)
+
+
+def test_runs_on_the_real_test2_bag(test2_bag, shared_data):
+    """Real Jackal data: odometry and IMU topics are detected, the graph solves to the end, the online and
+    smoothed trajectories are finite, and every keyframe has a positive-definite pose marginal."""
+    rec = read_bag(test2_bag)
+    log = run("smoother", rec)
+    assert log.meta["odom_topic"] == "/jackal_velocity_controller/odom" and log.meta["imu_topic"] == "/imu/data"
+    duration = (rec.end_ns - rec.start_ns) / 1e9
+    assert len(log.states) == pytest.approx(duration * 10, abs=15)
+    assert np.all(np.isfinite(log.states.pose)) and np.all(np.isfinite(log.smoothed.pose))
+    assert np.all(np.linalg.eigvalsh(log.states.pose_cov[1:, :3, :3]) > 0)
+    assert not any(lvl >= 2 for lvl in log.diagnostics.level)
+    # The EKF with the peer's own parameters ends near (1.02, 3.43); the smoother, with wheel twist and gyro
+    # only (no IMU orientation), is reported next to it in the report, not asserted equal.
+    ekf = registry.get("ekf")
+    ekf_log = registry.run_estimator("ekf", rec, ekf.load_config(
+        str(shared_data / "robot_localization" / "test_ekf_localization_node_bag2.yaml")))
+    assert np.linalg.norm(ekf_log.states.pose[-1, :2] - [1.0206, 3.4292]) < 0.1383
+    assert np.linalg.norm(log.states.pose[-1, :2]) < duration * 1.0     # no runaway: within 1 m/s of travel
