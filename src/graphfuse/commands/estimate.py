@@ -58,6 +58,8 @@ def run(args) -> int:
             print(f"graphfuse estimate: warning: the input already publishes /tf {', '.join(owners)}; the output's "
                   f"/tf is the estimator's only (a second publisher would be a competing-TF fault)", file=sys.stderr)
     log = registry.run_estimator(args.estimator, recording, config)
+    for note in log.meta.get("notes", []):        # e.g. the smoother's choice of topics
+        print(f"{args.estimator}: {note}", file=sys.stderr)
     out = Path(args.output)
     inputs, _ = recording.split_truth()
     write_estimate_bag(log, out, inputs)

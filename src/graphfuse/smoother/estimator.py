@@ -32,70 +32,77 @@ COVERED = 0.9   # fraction of a keyframe interval a sensor must cover for its fa
 
 
 class Isam2Backend:
+    """iSAM2 with QR. `gtsam_s` accumulates the time spent inside gtsam (update, estimate, marginals) and
+    `update_s` each keyframe's update + estimate latency, for the benchmark's glue-vs-solver ratio."""
+
     def __init__(self, cfg):
+        self.isam = gtsam.ISAM2(self._params(cfg))
+        self.gtsam_s = 0.0
+        self.update_s: list[float] = []
+
+    @staticmethod
+    def _params(cfg):
         s = cfg["solver"]
         p = gtsam.ISAM2Params()
         p.setFactorization("QR")            # Cholesky refuses the weakly excited bias directions (notes)
         p.setRelinearizeThreshold(s["relinearize_threshold"])
         p.relinearizeSkip = s["relinearize_skip"]
-        self.isam = gtsam.ISAM2(p)
-        self.solver_s = 0.0
+        return p
+
+    def _timed(self, fn, *args):
+        t = time.perf_counter()
+        out = fn(*args)
+        self.gtsam_s += time.perf_counter() - t
+        return out
 
     def update(self, graph, values, stamps):
         t = time.perf_counter()
-        self.isam.update(graph, values)
-        self.solver_s += time.perf_counter() - t
+        self._timed(self.isam.update, graph, values)
+        self.update_s.append(time.perf_counter() - t)
 
     def pose(self, k):
-        return self.isam.calculateEstimatePose3(X(k))
+        return self._timed(self.isam.calculateEstimatePose3, X(k))
 
     def velocity(self, k):
-        return self.isam.calculateEstimateVector(V(k))
+        return self._timed(self.isam.calculateEstimateVector, V(k))
 
     def bias(self, k):
-        return self.isam.calculateEstimateConstantBias(B(k))
+        return self._timed(self.isam.calculateEstimateConstantBias, B(k))
 
     def marginal(self, key):
-        t = time.perf_counter()
-        m = self.isam.marginalCovariance(key)
-        self.solver_s += time.perf_counter() - t
-        return m
+        return self._timed(self.isam.marginalCovariance, key)
 
     def smoothed(self, n):
-        est = self.isam.calculateEstimate()
+        est = self._timed(self.isam.calculateEstimate)
         return [(est.atPose3(X(k)), est.atVector(V(k)), est.atConstantBias(B(k)),
                  self.marginal(X(k)), self.marginal(B(k))) for k in range(n)]
 
 
 class FixedLagBackend(Isam2Backend):
     def __init__(self, cfg):
-        s = cfg["solver"]
-        p = gtsam.ISAM2Params()
-        p.setFactorization("QR")
-        p.setRelinearizeThreshold(s["relinearize_threshold"])
-        p.relinearizeSkip = s["relinearize_skip"]
-        self.isam = gtsam.IncrementalFixedLagSmoother(s["lag"], p)
-        self.lag = s["lag"]
+        self.isam = gtsam.IncrementalFixedLagSmoother(cfg["solver"]["lag"], self._params(cfg))
+        self.lag = cfg["solver"]["lag"]
         self.dt = 1.0 / cfg["keyframes"]["rate"]
-        self.solver_s = 0.0
+        self.gtsam_s = 0.0
+        self.update_s: list[float] = []
         self.stamps: dict[int, float] = {}
         self.leaving: dict[int, tuple] = {}
         self.next_out = 0
 
     def update(self, graph, values, stamps):
         t = time.perf_counter()
-        self.isam.update(graph, values, stamps)
-        self.solver_s += time.perf_counter() - t
+        self._timed(self.isam.update, graph, values, stamps)
+        self.update_s.append(time.perf_counter() - t)
         for key, ts in stamps.items():
             if gtsam.Symbol(key).chr() == ord("x"):
                 self.stamps[gtsam.Symbol(key).index()] = ts
         # Record each keyframe just before an update marginalises it (keys older than about newest - lag go;
-        # one keyframe of margin because the boundary is inclusive):
-        # that is its fixed-lag smoothed estimate.
+        # one keyframe of margin because the boundary is inclusive): its fixed-lag smoothed estimate.
         newest = max(self.stamps.values())
         while self.next_out in self.stamps and self.stamps[self.next_out] < newest + 2 * self.dt - self.lag:
             k = self.next_out
             self.leaving[k] = (self.pose(k), self.velocity(k), self.bias(k), self.marginal(X(k)), self.marginal(B(k)))
+            del self.stamps[k]
             self.next_out += 1
 
     def smoothed(self, n):
@@ -111,8 +118,8 @@ class BatchBackend:
     def __init__(self, cfg):
         self.graph = gtsam.NonlinearFactorGraph()
         self.values = gtsam.Values()
-        self.solver_s = 0.0
-        self.result = None
+        self.gtsam_s = 0.0
+        self.update_s: list[float] = []
 
     def update(self, graph, values, stamps):
         self.graph.push_back(graph)
@@ -135,15 +142,26 @@ class BatchBackend:
         t = time.perf_counter()
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(100)
-        self.result = gtsam.LevenbergMarquardtOptimizer(self.graph, self.values, params).optimize()
-        marg = gtsam.Marginals(self.graph, self.result)
-        out = [(self.result.atPose3(X(k)), self.result.atVector(V(k)), self.result.atConstantBias(B(k)),
+        result = gtsam.LevenbergMarquardtOptimizer(self.graph, self.values, params).optimize()
+        marg = gtsam.Marginals(self.graph, result)
+        out = [(result.atPose3(X(k)), result.atVector(V(k)), result.atConstantBias(B(k)),
                 marg.marginalCovariance(X(k)), marg.marginalCovariance(B(k))) for k in range(n)]
-        self.solver_s += time.perf_counter() - t
+        self.gtsam_s += time.perf_counter() - t
         return out
 
 
 BACKENDS = {"isam2": Isam2Backend, "fixed_lag": FixedLagBackend, "batch": BatchBackend}
+
+
+def _latency_summary(update_s: list[float]) -> dict:
+    """Per-keyframe update latency: median, p99, max, and the medians of the first and last 10% (flatness)."""
+    if not update_s:
+        return {}
+    a = np.asarray(update_s) * 1e3
+    tenth = max(1, a.size // 10)
+    return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
+            "first_10pct_median": float(np.median(a[:tenth])), "last_10pct_median": float(np.median(a[-tenth:])),
+            "n": int(a.size)}
 
 
 def _state_row(pose: gtsam.Pose3, vel, bias, cov_x, cov_b, omega_body):
@@ -292,7 +310,8 @@ def run_smoother(inputs: Recording, cfg: dict, name: str = "smoother") -> Estima
     smoothed_table = smoothed.build()
     online = states.build() if cfg["solver"]["kind"] != "batch" else smoothed_table
     meta = {"solver": cfg["solver"]["kind"], "keyframes": n_kf, "odom_topic": odom_name, "imu_topic": imu_name,
-            "wall_s": time.perf_counter() - wall0, "solver_s": backend.solver_s, "config": cfg.get("_path"),
+            "wall_s": time.perf_counter() - wall0, "gtsam_s": backend.gtsam_s, "config": cfg.get("_path"),
+            "update_latency_ms": _latency_summary(backend.update_s),
             "imu_noise_density": [imu.gyro_density, imu.acc_density] if imu else None,
             "online_is_causal": cfg["solver"]["kind"] != "batch", "notes": notes}
     return EstimateLog(name, wheel.frame if wheel else "odom", base, online, innov.build(), dlog.build(),

@@ -163,9 +163,8 @@ def integrate_twist(w: WheelStream, a: float, b: float, timeout: float):
     t = w.t
     lo = np.searchsorted(t, a, side="right")
     hi = np.searchsorted(t, b, side="left") + 1
-    x = y = th = 0.0
+    x = y = th = covered = 0.0
     P = np.zeros((3, 3))
-    covered = 0.0
     for j in range(max(lo, 1), min(hi, t.size)):
         t_prev, t_j = t[j - 1], t[j]
         if t_j - t_prev > timeout:
@@ -179,8 +178,8 @@ def integrate_twist(w: WheelStream, a: float, b: float, timeout: float):
         c, s = np.cos(thm), np.sin(thm)
         dxdth, dydth = -s * ux - c * uy, c * ux - s * uy
         A = np.array([[1.0, 0.0, dxdth], [0.0, 1.0, dydth], [0.0, 0.0, 1.0]])
-        B = np.array([[c, -s, 0.5 * dxdth], [s, c, 0.5 * dydth], [0.0, 0.0, 1.0]])
-        P = A @ P @ A.T + B @ (w.cov[j] * dt * dt) @ B.T
+        Bm = np.array([[c, -s, 0.5 * dxdth], [s, c, 0.5 * dydth], [0.0, 0.0, 1.0]])
+        P = A @ P @ A.T + Bm @ (w.cov[j] * (dt * dt)) @ Bm.T
         x, y, th = x + c * ux - s * uy, y + s * ux + c * uy, th + ut
         covered += dt
     return np.array([x, y, th]), P, covered
