@@ -140,7 +140,7 @@ def write_bag(recording: Recording, path: str | Path, progress=None) -> Path:
         conns = {}
         for n in names:
             topic = recording.topics[n]
-            qos = _latched_qos() if n == "/tf_static" else ()
+            qos = _latched_qos() if n in ("/tf_static", "/map") else ()   # both latched in ROS 2
             conns[n] = writer.add_connection(n, topic.msgtype, typestore=ts, offered_qos_profiles=qos)
         # Encode each topic (vectorised where the layout is fixed), then write in receive-time order
         # (stable: topic order, then row order) so the bag is in log order.

@@ -1,4 +1,5 @@
 """An EstimateLog as a bag a ROS user can open: /odometry/filtered, /tf (world -> base_link), /diagnostics.
+(An estimator may add or replace topics through log.meta["bag_topics"]; see _hook_topics.)
 
 Estimator-agnostic (the EKF and the smoother share it). /odometry/filtered is nav_msgs/Odometry with the pose
 and its covariance in the log's world frame and the twist in base_link; /tf carries the one world -> base_link
@@ -46,7 +47,25 @@ def estimate_log_to_recording(log: EstimateLog) -> Recording:
     topics = {"/odometry/filtered": odom, "/tf": tf}
     if m:
         topics["/diagnostics"] = diag
+    topics.update(_hook_topics(log))
     return Recording(topics, {"estimator": log.estimator, "frame": log.frame, "base_frame": log.base_frame})
+
+
+def _hook_topics(log: EstimateLog) -> dict[str, Topic]:
+    """Estimator-specific topics: log.meta["bag_topics"] = "module:function" names a function(log) ->
+    {name: Topic}; its topics are added, and replace same-named ones (e.g. AMCL's /tf carries map -> odom)."""
+    spec = log.meta.get("bag_topics") if isinstance(log.meta, dict) else None
+    if not spec:
+        return {}
+    import importlib
+
+    from graphfuse.errors import GraphfuseError
+    mod, _, fn = str(spec).partition(":")
+    try:
+        func = getattr(importlib.import_module(mod), fn)
+    except (ImportError, AttributeError) as e:
+        raise GraphfuseError(f"{log.estimator}: output-bag hook '{spec}' cannot be loaded: {e}") from None
+    return dict(func(log))
 
 
 def write_estimate_bag(log: EstimateLog, path: str | Path, inputs: Recording | None = None) -> Path:

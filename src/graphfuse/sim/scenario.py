@@ -9,6 +9,7 @@ import copy
 from pathlib import Path
 
 from graphfuse.config import B, ConfigError, F, I, L, S, V, load_toml, validate
+from graphfuse.sim.kidnap import KIDNAP
 
 SEGMENT = {
     "kind": S(choices=("hold", "straight", "arc", "turn")),
@@ -81,6 +82,7 @@ SCHEMA = {
               "left": F(1.0, min=0.0, max=10.0, help="wheel rotation / ground travel"),
               "right": F(1.0, min=0.0, max=10.0)}],
     "physics": {"rate": F(1000.0, min=1000.0, max=100000.0), "gravity": F(9.81, min=0.0, max=30.0)},
+    "kidnap": [KIDNAP],
     "faults": L([], help="faults applied after simulation (same parameters as `graphfuse fault`)"),
 }
 

@@ -20,6 +20,8 @@ from __future__ import annotations
 import numpy as np
 
 from graphfuse.recording import Recording, Topic
+from graphfuse.sim.kidnap import apply_kidnaps
+from graphfuse.sim.mapping import occupancy_grid_topic
 from graphfuse.sim.route import build_segments, motion, route_duration
 from graphfuse.sim.world import World
 from graphfuse.transforms import quat_from_rpy, rpy_to_matrix
@@ -84,9 +86,12 @@ def simulate(sc: dict, seed: int | None = None) -> Recording:
     if sensors["laser"]["enabled"]:
         rec.topics[SCAN_TOPIC] = _laser(sc, truth, rng_laser, rng_delay, stamp)
     rec.topics["/tf_static"] = _tf_static(sc, t0)
+    rec.topics["/map"] = occupancy_grid_topic(sc)               # the known map, for AMCL and for plots
     if sensors["wheel"]["publish_tf"]:
         rec.topics["/tf"] = _odom_tf(rec.topics[WHEEL_TOPIC])
     rec.topics.update(_truth_topics(sc, truth, bias_g, bias_a, stamp))
+    if sc.get("kidnap"):
+        rec = apply_kidnaps(rec, sc, seed)       # truth and laser move; wheels and IMU do not see it
     if sc.get("faults"):
         from graphfuse.faults import apply_faults  # scenario-named faults, same parameters as the CLI
         rec = apply_faults(rec, sc["faults"], seed=seed)
