@@ -142,22 +142,25 @@ def parse_static_tf(text: str, where: str = "--static-tf") -> tuple[str, str, np
     return parts[6], parts[7], make_transform([x, y, z], rpy_to_matrix(roll, pitch, yaw))
 
 
-def euler_rate_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """E with w_world = E @ d(roll, pitch, yaw)/dt for R = Rz(yaw) Ry(pitch) Rx(roll)."""
+def euler_rate_matrix(roll, pitch, yaw) -> np.ndarray:
+    """E with w_world = E @ d(roll, pitch, yaw)/dt for R = Rz(yaw) Ry(pitch) Rx(roll); vectorised (..., 3, 3)."""
     cp, sp = np.cos(pitch), np.sin(pitch)
     cy, sy = np.cos(yaw), np.sin(yaw)
-    return np.array([[cy * cp, -sy, 0.0], [sy * cp, cy, 0.0], [-sp, 0.0, 1.0]])
+    z, o = np.zeros_like(cp), np.ones_like(cp)
+    return np.stack([np.stack([cy * cp, -sy, z], -1), np.stack([sy * cp, cy, z], -1), np.stack([-sp, z, o], -1)], -2)
 
 
 def body_to_world_pose_covariance(R: np.ndarray, rpy, cov_body: np.ndarray) -> np.ndarray:
-    """Convert a Pose3 marginal covariance in GTSAM's body tangent space (order rx ry rz tx ty tz;
+    """Convert Pose3 marginal covariances in GTSAM's body tangent space (order rx ry rz tx ty tz;
     T_true = T_est * Exp(xi)) into the EstimateLog's world-frame order (x y z roll pitch yaw).
+    Vectorised: R (..., 3, 3), rpy (..., 3), cov_body (..., 6, 6).
 
     First order: position error in world = R dt_body; rotation error in world = R dr_body; the Euler-angle
     error is E^-1 times the world rotation error (E from euler_rate_matrix)."""
-    M_rot = np.linalg.solve(euler_rate_matrix(*rpy), R)
-    J = np.zeros((6, 6))
-    J[0:3, 3:6] = R          # x y z  <- tx ty tz
-    J[3:6, 0:3] = M_rot      # roll pitch yaw <- rx ry rz
-    out = J @ cov_body @ J.T
-    return 0.5 * (out + out.T)
+    R, rpy, cov_body = np.asarray(R, float), np.asarray(rpy, float), np.asarray(cov_body, float)
+    E = euler_rate_matrix(rpy[..., 0], rpy[..., 1], rpy[..., 2])
+    J = np.zeros(cov_body.shape)
+    J[..., 0:3, 3:6] = R                           # x y z  <- tx ty tz
+    J[..., 3:6, 0:3] = np.linalg.solve(E, R)       # roll pitch yaw <- rx ry rz
+    out = J @ cov_body @ np.swapaxes(J, -1, -2)
+    return 0.5 * (out + np.swapaxes(out, -1, -2))

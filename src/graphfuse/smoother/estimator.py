@@ -20,7 +20,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
 from graphfuse.estimate_log import (OK, WARN, DiagnosticRecorder, EstimateLog, InnovationRecorder,
-                                    StateRecorder)
+                                    StateTable)
 from graphfuse.recording import Recording
 from graphfuse.smoother import factors
 from graphfuse.smoother.config import load_smoother_config
@@ -93,6 +93,9 @@ class FixedLagBackend(Isam2Backend):
         t = time.perf_counter()
         self._timed(self.isam.update, graph, values, stamps)
         self.update_s.append(time.perf_counter() - t)
+        # One estimate of the whole (bounded) window per update: the typed single-key getters of the
+        # fixed-lag smoother recompute it on every call.
+        self.est = self._timed(self.isam.calculateEstimate)
         for key, ts in stamps.items():
             if gtsam.Symbol(key).chr() == ord("x"):
                 self.stamps[gtsam.Symbol(key).index()] = ts
@@ -104,6 +107,15 @@ class FixedLagBackend(Isam2Backend):
             self.leaving[k] = (self.pose(k), self.velocity(k), self.bias(k), self.marginal(X(k)), self.marginal(B(k)))
             del self.stamps[k]
             self.next_out += 1
+
+    def pose(self, k):
+        return self.est.atPose3(X(k))
+
+    def velocity(self, k):
+        return self.est.atVector(V(k))
+
+    def bias(self, k):
+        return self.est.atConstantBias(B(k))
 
     def smoothed(self, n):
         out = [self.leaving[k] for k in range(min(self.next_out, n))]
@@ -164,14 +176,33 @@ def _latency_summary(update_s: list[float]) -> dict:
             "n": int(a.size)}
 
 
-def _state_row(pose: gtsam.Pose3, vel, bias, cov_x, cov_b, omega_body):
-    R = pose.rotation().matrix()
-    rpy = matrix_to_rpy(R)
-    p = np.asarray(pose.translation())
-    twist = np.concatenate([R.T @ np.asarray(vel), omega_body])
-    pose_cov = body_to_world_pose_covariance(R, rpy, cov_x) if cov_x is not None else np.full((6, 6), np.nan)
-    bias_cov = np.asarray(cov_b) if cov_b is not None else np.full((6, 6), np.nan)
-    return np.concatenate([p, rpy]), pose_cov, twist, None, np.asarray(bias.vector()), bias_cov
+class StateCollector:
+    """Per keyframe the raw GTSAM results; `build()` converts them all at once (vectorised) into a
+    StateTable: world-frame pose covariance, body-frame twist, bias [acc, gyro] as GTSAM orders it."""
+
+    def __init__(self):
+        self.t, self.T, self.v, self.b, self.cx, self.cb, self.w = [], [], [], [], [], [], []
+
+    def add(self, t_ns, pose: gtsam.Pose3, vel, bias, cov_x, cov_b, omega_body):
+        self.t.append(t_ns)
+        self.T.append(pose.matrix())
+        self.v.append(np.asarray(vel, float))
+        self.b.append(np.asarray(bias.vector(), float))
+        self.cx.append(np.full((6, 6), np.nan) if cov_x is None else np.asarray(cov_x))
+        self.cb.append(np.full((6, 6), np.nan) if cov_b is None else np.asarray(cov_b))
+        self.w.append(np.asarray(omega_body, float))
+
+    def build(self) -> StateTable:
+        n = len(self.t)
+        if n == 0:
+            return StateTable.empty()
+        T = np.stack(self.T)
+        R = T[:, :3, :3]
+        rpy = np.stack([matrix_to_rpy(r) for r in R])
+        twist = np.concatenate([np.einsum("nji,nj->ni", R, np.stack(self.v)), np.stack(self.w)], axis=1)
+        return StateTable(np.array(self.t, np.int64), np.concatenate([T[:, :3, 3], rpy], axis=1),
+                          body_to_world_pose_covariance(R, rpy, np.stack(self.cx)), twist,
+                          np.full((n, 6, 6), np.nan), np.stack(self.b), np.stack(self.cb))
 
 
 def run_smoother(inputs: Recording, cfg: dict, name: str = "smoother") -> EstimateLog:
@@ -194,7 +225,7 @@ def run_smoother(inputs: Recording, cfg: dict, name: str = "smoother") -> Estima
     n_kf = int(np.floor((t_end - t_start) / dt + 1e-9)) + 1
     params = factors.imu_params(imu, cfg) if imu else None
     backend = BACKENDS[cfg["solver"]["kind"]](cfg)
-    states, innov, dlog = StateRecorder(), InnovationRecorder(), DiagnosticRecorder()
+    states, innov, dlog = StateCollector(), InnovationRecorder(), DiagnosticRecorder()
     for t_ns, level, src, msg in diag:
         dlog.add(t_ns, level, src, msg)
     for n in notes:
@@ -233,8 +264,8 @@ def run_smoother(inputs: Recording, cfg: dict, name: str = "smoother") -> Estima
             last_cov = (backend.marginal(X(k)), backend.marginal(B(k)))
             mv = backend.marginal(V(k))
             cov_v = np.zeros((3, 3)) if mv is None else np.asarray(mv)
-        row = _state_row(nav_prev.pose(), nav_prev.velocity(), bias_prev, *last_cov, omega_body(t_kf, bias_prev))
-        states.add(stamp_ns(t_kf), *row)
+        states.add(stamp_ns(t_kf), nav_prev.pose(), nav_prev.velocity(), bias_prev, *last_cov,
+                   omega_body(t_kf, bias_prev))
 
     log_online(0, t_start)
     imu_was, wheel_was = imu is not None, wheel is not None
@@ -303,14 +334,15 @@ def run_smoother(inputs: Recording, cfg: dict, name: str = "smoother") -> Estima
         nav_prev = gtsam.NavState(backend.pose(k), backend.velocity(k))
         bias_prev = backend.bias(k)
         log_online(k, b)
-    smoothed = StateRecorder()
+    smoothed = StateCollector()
     for k, (pose, vel, bias, cx, cb) in enumerate(backend.smoothed(n_kf)):
         t_kf = t_start + k * dt
-        smoothed.add(stamp_ns(t_kf), *_state_row(pose, vel, bias, cx, cb, omega_body(t_kf, bias)))
+        smoothed.add(stamp_ns(t_kf), pose, vel, bias, cx, cb, omega_body(t_kf, bias))
     smoothed_table = smoothed.build()
     online = states.build() if cfg["solver"]["kind"] != "batch" else smoothed_table
     meta = {"solver": cfg["solver"]["kind"], "keyframes": n_kf, "odom_topic": odom_name, "imu_topic": imu_name,
-            "wall_s": time.perf_counter() - wall0, "gtsam_s": backend.gtsam_s, "config": cfg.get("_path"),
+            "wall_s": time.perf_counter() - wall0, "gtsam_s": backend.gtsam_s, "update_s": float(sum(backend.update_s)),
+            "config": cfg.get("_path"),
             "update_latency_ms": _latency_summary(backend.update_s),
             "imu_noise_density": [imu.gyro_density, imu.acc_density] if imu else None,
             "online_is_causal": cfg["solver"]["kind"] != "batch", "notes": notes}

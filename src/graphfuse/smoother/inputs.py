@@ -11,6 +11,7 @@ with a diagnostic (the data are used as stamped, never re-timed).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -162,10 +163,10 @@ def integrate_twist(w: WheelStream, a: float, b: float, timeout: float):
     Returns (delta (dx, dy, dth), P 3x3, covered seconds)."""
     t = w.t
     lo = np.searchsorted(t, a, side="right")
-    hi = np.searchsorted(t, b, side="left") + 1
+    hi = min(int(np.searchsorted(t, b, side="left")) + 1, t.size)
     x = y = th = covered = 0.0
     P = np.zeros((3, 3))
-    for j in range(max(lo, 1), min(hi, t.size)):
+    for j in range(max(int(lo), 1), hi):
         t_prev, t_j = t[j - 1], t[j]
         if t_j - t_prev > timeout:
             continue
@@ -175,7 +176,7 @@ def integrate_twist(w: WheelStream, a: float, b: float, timeout: float):
         vx, vy, wz = w.twist[j]
         ux, uy, ut = vx * dt, vy * dt, wz * dt
         thm = th + 0.5 * ut
-        c, s = np.cos(thm), np.sin(thm)
+        c, s = math.cos(thm), math.sin(thm)
         dxdth, dydth = -s * ux - c * uy, c * ux - s * uy
         A = np.array([[1.0, 0.0, dxdth], [0.0, 1.0, dydth], [0.0, 0.0, 1.0]])
         Bm = np.array([[c, -s, 0.5 * dxdth], [s, c, 0.5 * dydth], [0.0, 0.0, 1.0]])
