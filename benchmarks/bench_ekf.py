@@ -1,24 +1,47 @@
 """EKF benchmark on long_run: filter cycles per second, real-time factor, and the same predict/update sequence
 through our Ekf versus filterpy's ExtendedKalmanFilter. Prints numbers and ratios (not part of the tests).
 
-    .venv/bin/python benchmarks/bench_ekf.py [scenario.toml]
+    .venv/bin/python benchmarks/bench_ekf.py [scenario.toml] [--repeat N]
+
+Every timing is the best of N runs (default 5), and ours and filterpy's are interleaved, so that a busy
+machine slows both alike; wall-clock and process CPU time are both shown (on a shared machine the CPU time
+is the steadier of the two). BLAS is held to one thread (unless the environment says otherwise): these are
+15x15 matrices, and idle BLAS threads spinning would only add to the CPU time of both.
 """
-import sys
-import time
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import time  # noqa: E402
 from pathlib import Path
 
-import numpy as np
+import numpy as np  # noqa: E402
 
-from baselines.ekf import EKF
-from baselines.ekf.filter import Ekf
-from graphfuse.sim import load_scenario, simulate
+from baselines.ekf import EKF  # noqa: E402
+from baselines.ekf.filter import Ekf  # noqa: E402
+from graphfuse.sim import load_scenario, simulate  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def best_of(fn, repeat):
+    """(best wall seconds, best CPU seconds) of `repeat` calls."""
+    wall = cpu = np.inf
+    for _ in range(repeat):
+        w, c = time.perf_counter(), time.process_time()
+        fn()
+        wall, cpu = min(wall, time.perf_counter() - w), min(cpu, time.process_time() - c)
+    return wall, cpu
+
+
 def main():
-    scenario = sys.argv[1] if len(sys.argv) > 1 else ROOT / "scenarios" / "long_run.toml"
-    rec = simulate(load_scenario(scenario), seed=0)
+    ap = argparse.ArgumentParser()
+    ap.add_argument("scenario", nargs="?", default=str(ROOT / "scenarios" / "long_run.toml"))
+    ap.add_argument("--repeat", type=int, default=5)
+    args = ap.parse_args()
+    rec = simulate(load_scenario(args.scenario), seed=0)
     inputs, _ = rec.split_truth()
     duration = (inputs.end_ns - inputs.start_ns) * 1e-9
     cfg = EKF.load_config(None)
@@ -31,64 +54,66 @@ def main():
         ops.append(("p", dt))
         return orig_p(self, dt)
 
-    def ru(self, z, H, R, angle_rows=None, threshold=np.inf):
-        ops.append(("u", z.copy(), H, R.copy()))
-        return orig_u(self, z, H, R, angle_rows, threshold)
+    def ru(self, z, H, R, angle_rows=None, threshold=np.inf, model=None):
+        ops.append(("u", z.copy(), H, R.copy(), model))
+        return orig_u(self, z, H, R, angle_rows, threshold, model)
 
     Ekf.predict, Ekf.update = rp, ru
     try:
         log = EKF.run(inputs, cfg)
     finally:
         Ekf.predict, Ekf.update = orig_p, orig_u
-    best = np.inf
-    for _ in range(3):
-        t = time.perf_counter()
-        log = EKF.run(inputs, cfg)
-        best = min(best, time.perf_counter() - t)
     cycles = int(round(duration * cfg.params.frequency))
-    print(f"scenario {Path(scenario).name}: {duration:.1f} s of data, {cycles} cycles, {len(log.innovations)} updates")
-    print(f"full run (prepare + loop + log): {best:.3f} s  -> {cycles / best:.0f} cycles/s, "
-          f"{duration / best:.0f}x real time (target >= 300x)")
-    for record_gain in (False,):
-        c2 = EKF.load_config(None, record_gain=record_gain)
-        t = time.perf_counter()
-        EKF.run(inputs, c2)
-        d = time.perf_counter() - t
-        print(f"full run without storing gains: {d:.3f} s -> {duration / d:.0f}x real time")
+    print(f"scenario {Path(args.scenario).name}: {duration:.1f} s of data, {cycles} cycles, "
+          f"{len(log.innovations)} updates; best of {args.repeat}")
+    for label, c in (("full run (prepare + loop + log)", cfg),
+                     ("full run without storing gains", EKF.load_config(None, record_gain=False))):
+        wall, cpu = best_of(lambda: EKF.run(inputs, c), args.repeat)
+        print(f"{label}: wall {wall:.3f} s -> {cycles / wall:.0f} cycles/s, {duration / wall:.0f}x real time; "
+              f"CPU {cpu:.3f} s -> {cycles / cpu:.0f} cycles/s, {duration / cpu:.0f}x (target >= 300x)")
 
     p = cfg.params
     n_p = sum(1 for o in ops if o[0] == "p")
-    ours = Ekf(p.process_noise_covariance, p.initial_estimate_covariance, p.initial_state)
-    t = time.perf_counter()
-    for o in ops:
-        if o[0] == "p":
-            ours.predict(o[1])
-        else:
-            ours.update(o[1], o[2], o[3])
-    t_ours = time.perf_counter() - t
+
+    def run_ours():
+        ours = Ekf(p.process_noise_covariance, p.initial_estimate_covariance, p.initial_state)
+        for o in ops:
+            if o[0] == "p":
+                ours.predict(o[1])
+            else:
+                ours.update(o[1], o[2], o[3], model=o[4])
+        return ours
 
     try:
         from filterpy.kalman import ExtendedKalmanFilter
     except ImportError:
         print("filterpy not installed: skipping the comparison")
         return
-    ref = ExtendedKalmanFilter(dim_x=15, dim_z=1)
-    ref.x, ref.P = p.initial_state.copy(), p.initial_estimate_covariance.copy()
-    helper = Ekf(p.process_noise_covariance, p.initial_estimate_covariance, p.initial_state)
-    t = time.perf_counter()
-    for o in ops:
-        if o[0] == "p":
-            # filterpy needs F and f(x) from the user: the same motion model, called the same way.
-            xf, F = helper.transfer(o[1], ref.x)
-            ref.F, ref.Q = F, p.process_noise_covariance * o[1]
-            ref.predict_x = lambda u=0, xf=xf: setattr(ref, "x", xf)
-            ref.predict()
-        else:
-            H = o[2]
-            ref.update(o[1], HJacobian=lambda x, H=H: H, Hx=lambda x, H=H: H @ x, R=o[3])
-    t_ref = time.perf_counter() - t
-    print(f"same {n_p} predicts + {len(ops) - n_p} updates: ours {t_ours:.3f} s, filterpy {t_ref:.3f} s, "
-          f"ratio {t_ref / t_ours:.2f}x (target >= 2x); final |dx| = {np.abs(ours.x - ref.x).max():.2e}")
+
+    def run_ref():
+        ref = ExtendedKalmanFilter(dim_x=15, dim_z=1)
+        ref.x, ref.P = p.initial_state.copy(), p.initial_estimate_covariance.copy()
+        helper = Ekf(p.process_noise_covariance, p.initial_estimate_covariance, p.initial_state)
+        for o in ops:
+            if o[0] == "p":
+                # filterpy needs F and f(x) from the user: the same motion model, called the same way.
+                xf, F = helper.transfer(o[1], ref.x)
+                ref.F, ref.Q = F, p.process_noise_covariance * o[1]
+                ref.predict_x = lambda u=0, xf=xf: setattr(ref, "x", xf)
+                ref.predict()
+            else:
+                H = o[2]
+                ref.update(o[1], HJacobian=lambda x, H=H: H, Hx=lambda x, H=H: H @ x, R=o[3])
+        return ref
+
+    t_ours = t_ref = np.array([np.inf, np.inf])
+    for _ in range(args.repeat):          # interleaved: a load spike hits both
+        t_ours = np.minimum(t_ours, best_of(run_ours, 1))
+        t_ref = np.minimum(t_ref, best_of(run_ref, 1))
+    dx = np.abs(run_ours().x - run_ref().x).max()
+    print(f"same {n_p} predicts + {len(ops) - n_p} updates: ours {t_ours[0]:.3f} s, filterpy {t_ref[0]:.3f} s "
+          f"(wall), ratio {t_ref[0] / t_ours[0]:.2f}x; CPU ours {t_ours[1]:.3f} s, filterpy {t_ref[1]:.3f} s, "
+          f"ratio {t_ref[1] / t_ours[1]:.2f}x (target >= 2x); final |dx| = {dx:.2e}")
 
 
 if __name__ == "__main__":

@@ -104,3 +104,110 @@ def test_matches_filterpy_to_1e9():
         np.testing.assert_allclose(ours.P, ref.P, rtol=0, atol=1e-9)
         np.testing.assert_allclose(u.K, ref.K, rtol=0, atol=1e-9)
     assert abs(ours.x[5]) < np.pi       # no wrapping happened, so the comparison was like for like
+
+
+# ---- the fast paths against the textbook forms they replace ----
+def _random_case(rng, n, k, bias_cols=False):
+    A = rng.normal(size=(n, n)) * 0.3
+    P = A @ A.T + np.eye(n) * 0.01
+    P[0, 1] += 1e-15                            # a predict leaves P asymmetric at round-off level
+    rows = np.sort(rng.choice(min(n, 15), size=k, replace=False))
+    H = np.zeros((k, n))
+    H[np.arange(k), rows] = 1.0
+    if bias_cols:                               # a gyro with the bias state: w_meas = w + R_base_imu b
+        H[:, 15:18] = rng.normal(size=(k, 3)) * 0.5
+    B = rng.normal(size=(k, k)) * 0.1
+    R = B @ B.T + np.eye(k) * 0.01
+    x = rng.normal(size=n)
+    z = H @ x + rng.normal(size=k) * 0.5
+    angle = np.array([i for i, r in enumerate(rows) if 3 <= r <= 5])
+    return P, x, z, H, R, (angle if angle.size else None)
+
+
+@pytest.mark.parametrize("bias", [False, True])
+def test_update_matches_textbook_update(bias):
+    from baselines.ekf.filter import MeasurementModel
+    rng = np.random.default_rng(5)
+    n = 18 if bias else 15
+    for trial in range(200):
+        k = int(rng.integers(1, 7))
+        P, x, z, H, R, angle = _random_case(rng, n, k, bias)
+        thr = float(rng.choice([np.inf, 2.0, 4.0]))
+        fast, ref = (Ekf(np.zeros((15, 15)), np.eye(15), np.zeros(15), gyro_bias=bias) for _ in range(2))
+        for f in (fast, ref):
+            f.x, f.P = x.copy(), P.copy()
+        model = MeasurementModel.of(H) if trial % 2 else None          # given, or worked out from H
+        u = fast.update(z, H, R, angle, thr, model)
+        v = ref.update_textbook(z, H, R, angle, thr)
+        assert u.accepted == v.accepted
+        np.testing.assert_allclose(u.y, v.y, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(u.S, v.S, rtol=0, atol=1e-12)
+        assert u.nis == pytest.approx(v.nis, rel=1e-10)
+        if v.accepted:
+            np.testing.assert_allclose(u.K, v.K, rtol=0, atol=1e-10)
+        else:
+            assert u.K is None
+        np.testing.assert_allclose(fast.x, ref.x, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(fast.P, ref.P, rtol=0, atol=1e-10)
+        if v.accepted:
+            assert np.array_equal(fast.P, fast.P.T)                      # exactly symmetric, as the textbook's
+
+
+def test_measurement_model_structure():
+    from baselines.ekf.filter import MeasurementModel
+    H = np.zeros((2, 15))
+    H[0, 6], H[1, 11] = 1.0, 1.0
+    m = MeasurementModel.of(H)
+    assert m.cols.tolist() == [6, 11] and m.Hc is None
+    H = np.zeros((1, 18))
+    H[0, 11], H[0, 17] = 1.0, 0.9
+    m = MeasurementModel.of(H)
+    assert m.cols.tolist() == [11, 17] and m.Hc.tolist() == [[1.0, 0.9]]
+
+
+def test_small_inverse_and_singular_S():
+    from baselines.ekf.filter import small_inv
+    rng = np.random.default_rng(9)
+    for k in range(1, 7):
+        S = rng.normal(size=(k, k)) + np.eye(k) * 3
+        np.testing.assert_allclose(small_inv(S), np.linalg.inv(S), rtol=1e-12, atol=1e-12)
+        with pytest.raises(np.linalg.LinAlgError):
+            small_inv(np.zeros((k, k)))
+    ekf = Ekf(np.zeros((15, 15)), np.zeros((15, 15)), np.zeros(15))
+    H = np.zeros((2, 15))
+    H[0, 0], H[1, 1] = 1.0, 1.0
+    u = ekf.update(np.ones(2), H, np.zeros((2, 2)))          # S = 0: rejected, as the textbook path does
+    assert not u.accepted and np.isnan(u.nis) and u.K is None
+
+
+def test_schedule_is_robot_localization_queue_order():
+    """The up-front processing order equals the cycle loop with a stamp-ordered queue that it replaced."""
+    import heapq
+    from types import SimpleNamespace
+    from baselines.ekf.node import RosFilter
+    rng = np.random.default_rng(2)
+    t0, period = 1_000_000_000, 20_000_000
+    parts = []
+    for _ in range(3):
+        m = 200
+        stamp = t0 + np.sort(rng.integers(0, 3_000_000_000, m))
+        recv = stamp + rng.integers(-5_000_000, 60_000_000, m)        # delays, some receive times before stamps
+        parts.append(SimpleNamespace(stamp=stamp, recv=recv, ok=rng.random(m) > 0.1))
+    f = RosFilter.__new__(RosFilter)
+    f.parts = parts
+    events, last = f._schedule(t0, period)
+    ev = sorted((int(p.recv[i]), int(p.stamp[i]), k, int(i)) for k, p in enumerate(parts) for i in np.flatnonzero(p.ok))
+    end = max(e[0] for e in ev)
+    out, heap, nxt, tc, cycles = [], [], 0, t0, 0
+    while True:
+        tc += period
+        cycles += 1
+        while nxt < len(ev) and ev[nxt][0] <= tc:
+            heapq.heappush(heap, (ev[nxt][1], nxt, ev[nxt][2], ev[nxt][3]))
+            nxt += 1
+        while heap and heap[0][0] <= tc:
+            s, _, k, i = heapq.heappop(heap)
+            out.append((cycles, s, k, i))
+        if tc > end and not heap:
+            break
+    assert events.tolist() == [list(o) for o in out] and last == cycles

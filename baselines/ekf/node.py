@@ -10,16 +10,20 @@
   to the cycle time (prediction only, growing covariance) and says so in the diagnostics.
 - Everything lands in an EstimateLog: the state after every cycle that moved the filter time, every innovation
   with S, K and NIS, and the diagnostics.
+
+Speed: the per-message work in Python is kept small. The order in which the cycles process the messages is
+worked out before the loop (`_schedule`, vectorised; tests/test_ekf_maths.py checks it against the queue it
+replaces), each part's H structure is analysed once (MeasurementModel), transforms are applied per topic
+during preparation, and states and innovations go into arrays allocated up front.
 """
 from __future__ import annotations
 
-import heapq
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from baselines.ekf.filter import N_BASE, Ekf
+from baselines.ekf.filter import N_BASE, Ekf, MeasurementModel
 from graphfuse.errors import GraphfuseError
 from graphfuse.estimate_log import (ERROR, OK, WARN, DiagnosticRecorder, EstimateLog, InnovationTable,
                                     StateTable)
@@ -63,10 +67,16 @@ class Part:
     gravity_rows: np.ndarray | None = None   # accel rows needing gravity from the state (no IMU orientation)
     gravity: float = 0.0
     needs_gravity: np.ndarray | None = None  # (M,) rows whose gravity comes from the state
+    forced: tuple[int, ...] = ()             # state rows added by two_d_mode (z = 0 pseudo-measurements)
 
     @property
     def variables(self) -> tuple[str, ...]:
         return tuple(STATE_NAMES[i] for i in self.rows)
+
+    @property
+    def measured(self) -> np.ndarray:
+        """Positions in `rows` of what the sensor really measures (not two_d_mode's forced rows)."""
+        return np.array([i for i, r in enumerate(self.rows) if r not in self.forced], int)
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -191,7 +201,8 @@ class RosFilter:
         if gravity_rows_block is not None:
             grows = np.array([i for i, r in enumerate(rows) if r in cfg_rows and r >= 12])
         self.parts.append(Part(name, topic.name, kind, rows, H, angle if angle.size else None, threshold,
-                               topic.stamp, topic.recv, z, R, ok, grows, p.gravitational_acceleration))
+                               topic.stamp, topic.recv, z, R, ok, grows, p.gravitational_acceleration,
+                               forced=tuple(r for r in forced if r not in cfg_rows)))
 
     def _pose_block(self, topic: Topic, s: SensorParams, tree: TfTree, position, quat, cov, ok):
         """Pose measurements as (x y z roll pitch yaw) of base_link in the world frame (+ covariance)."""
@@ -339,9 +350,34 @@ class RosFilter:
         return
 
     # ---------------------------------------------------------------- replay
+    def _schedule(self, t_start: int, period: int) -> tuple[np.ndarray, int]:
+        """The order in which the cycle loop processes the usable measurements, worked out up front.
+
+        robot_localization's loop: at cycle time tc = t_start + m * period (m = 1, 2, ...) every message
+        received by tc joins a queue, and the queued messages stamped <= tc are processed in stamp order (ties in
+        receive order). So a message is processed at the first cycle with tc >= max(receive time, stamp), and
+        within a cycle by (stamp, receive order). Returns the rows (cycle, stamp, part, row) in that order and
+        the last cycle (the loop runs until every message is received and processed)."""
+        cols = [[], [], [], []]     # recv, stamp, part, row
+        for k, part in enumerate(self.parts):
+            idx = np.flatnonzero(part.ok)
+            cols[0].append(part.recv[idx])
+            cols[1].append(part.stamp[idx])
+            cols[2].append(np.full(idx.size, k, np.int64))
+            cols[3].append(idx.astype(np.int64))
+        recv, stamp, part, row = (np.concatenate(c).astype(np.int64) if c else np.zeros(0, np.int64) for c in cols)
+        arrival = np.empty(recv.size, np.int64)
+        arrival[np.lexsort((row, part, stamp, recv))] = np.arange(recv.size)     # receive order
+        due = np.maximum(recv, stamp) - t_start
+        cycle = np.maximum(1, -(-due // period))                                   # ceil(due / period), >= 1
+        order = np.lexsort((arrival, stamp, cycle))
+        end = int(recv.max()) if recv.size else t_start
+        last = max((end - t_start) // period + 1, int(cycle.max()) if cycle.size else 1, 1)
+        return np.stack([cycle[order], stamp[order], part[order], row[order]], 1), last
+
     def run(self, inputs: Recording) -> EstimateLog:
         p, cfg = self.p, self.cfg
-        t_start = inputs.start_ns
+        t_start = int(inputs.start_ns)
         for w in p.warnings:
             self.diag.add(t_start, WARN, "config", w)
         if p.smooth_lagged_data:
@@ -352,34 +388,45 @@ class RosFilter:
                   gyro_bias=cfg.gyro_bias, gyro_bias_P0=cfg.gyro_bias_sigma0 ** 2,
                   gyro_bias_Q=cfg.gyro_bias_random_walk ** 2,
                   dynamic_process_noise=p.dynamic_process_noise_covariance)
-
-        # Arrivals: every usable row, in receive order.
-        ev = [(int(part.recv[i]), int(part.stamp[i]), k, int(i))
-              for k, part in enumerate(self.parts) for i in np.flatnonzero(part.ok)]
-        ev.sort(key=lambda e: (e[0], e[1], e[2], e[3]))
         period = int(round(1e9 / p.frequency))
         timeout = int(round(p.sensor_timeout * 1e9))
-        end = max([e[0] for e in ev], default=t_start)
+        events, last_cycle = self._schedule(t_start, period)
 
-        st_t, st_x, st_P = [], [], []
-        inn = []    # (t, part, y, S, K, nis, accepted)
-        heap: list = []
-        nxt = 0
+        # Per part, looked up once: the measurement model, and buffers for its innovations (every processed
+        # measurement but the first, which initialises the filter, gives one; the schedule says how many).
+        parts = self.parts
+        n_rec = np.bincount(events[1:, 2], minlength=len(parts)).tolist() if len(events) > 1 else [0] * len(parts)
+        dims = [len(part.rows) for part in parts]
+        rec_y = [np.empty((m, d)) for m, d in zip(n_rec, dims)]
+        rec_S = [np.empty((m, d, d)) for m, d in zip(n_rec, dims)]
+        rec_K = [np.empty((m, self.n, d)) if cfg.record_gain else None for m, d in zip(n_rec, dims)]   # accepted rows
+        rec_nis = [np.empty(m) for m in n_rec]
+        rec_acc = [np.empty(m, bool) for m in n_rec]
+        slot = [0] * len(parts)
+        H_ = [part.H for part in parts]
+        model_ = [MeasurementModel.of(part.H) for part in parts]
+        angle_ = [part.angle_rows for part in parts]
+        thr_ = [part.threshold for part in parts]
+        gravity_ = [part.gravity_rows is not None for part in parts]
+        record_gain = cfg.record_gain
+        st_t = []
+        st_x = np.empty((last_cycle, self.n))
+        st_P = np.empty((last_cycle, self.n, self.n))
+        update, predict = ekf.update, ekf.predict
+
         initialized = False
         t_filter = None
         t_logged = None
         in_timeout = False
         lag_warned: set[int] = set()
-        tc = t_start
-        while True:
-            tc += period
-            while nxt < len(ev) and ev[nxt][0] <= tc:
-                r, s_, k, i = ev[nxt]
-                heapq.heappush(heap, (s_, nxt, k, i))
-                nxt += 1
-            while heap and heap[0][0] <= tc:
-                stamp, _, k, i = heapq.heappop(heap)
-                part = self.parts[k]
+        ev_cycle, ev_stamp, ev_part, ev_row = (c.tolist() for c in events.T)
+        j, n_ev = 0, len(ev_cycle)
+        for m in range(1, last_cycle + 1):
+            tc = t_start + m * period
+            while j < n_ev and ev_cycle[j] == m:
+                stamp, k, i = ev_stamp[j], ev_part[j], ev_row[j]
+                j += 1
+                part = parts[k]
                 z, R = part.z[i], part.R[i]
                 if not initialized:
                     ekf.initialize(z, part.rows, R)
@@ -387,25 +434,32 @@ class RosFilter:
                     self.diag.add(stamp, OK, "filter", f"initialized from {part.name} ({', '.join(part.variables)})")
                     continue
                 if stamp > t_filter:
-                    ekf.predict((stamp - t_filter) * 1e-9)
+                    predict((stamp - t_filter) * 1e-9)
                     t_filter = stamp
                 elif stamp < t_filter and k not in lag_warned:
                     lag_warned.add(k)
                     self.diag.add(stamp, WARN, part.name, f"{part.topic}: measurement older than the filter state "
                                   f"by {(t_filter - stamp) * 1e-9:.3f} s fused without predicting (as "
                                   f"robot_localization without smooth_lagged_data); further ones not reported")
-                if part.gravity_rows is not None and part.needs_gravity[i]:
+                if gravity_[k] and part.needs_gravity[i]:
                     z = z.copy()
                     Rwb = rpy_to_matrix(*ekf.x[3:6])
                     z[part.gravity_rows] -= (Rwb.T @ [0.0, 0.0, part.gravity])[part.rows[part.gravity_rows] - 12]
-                u = ekf.update(z, part.H, R, part.angle_rows, part.threshold)
+                u = update(z, H_[k], R, angle_[k], thr_[k], model_[k])
                 if in_timeout:
                     in_timeout = False
                     self.diag.add(stamp, OK, "filter", f"measurements resumed ({part.name}) after a sensor timeout")
-                inn.append((stamp, k, u.y, u.S, u.K if cfg.record_gain else None, u.nis, u.accepted))
+                s = slot[k]
+                slot[k] = s + 1
+                rec_y[k][s] = u.y
+                rec_S[k][s] = u.S
+                rec_nis[k][s] = u.nis
+                rec_acc[k][s] = u.accepted
+                if record_gain and u.K is not None:
+                    rec_K[k][s] = u.K
                 if not u.accepted:
                     why = ("innovation covariance is singular" if math.isnan(u.nis) else
-                           f"Mahalanobis distance {math.sqrt(u.nis):.2f} >= threshold {part.threshold:g}")
+                           f"Mahalanobis distance {math.sqrt(u.nis):.2f} >= threshold {thr_[k]:g}")
                     self.diag.add(stamp, WARN, part.name, f"{part.topic}: measurement rejected: {why}")
             if initialized:
                 late = tc - t_filter
@@ -414,22 +468,20 @@ class RosFilter:
                         in_timeout = True
                         self.diag.add(tc, WARN, "filter", f"sensor timeout: no measurement for {late * 1e-9:.3f} s "
                                       f"(sensor_timeout {p.sensor_timeout:g} s); predicting only")
-                    ekf.predict(late * 1e-9)
+                    predict(late * 1e-9)
                     t_filter = tc
                 if t_logged is None or t_filter > t_logged:
+                    st_x[len(st_t)] = ekf.x
+                    st_P[len(st_t)] = ekf.P
                     st_t.append(t_filter)
-                    st_x.append(ekf.x.copy())
-                    st_P.append(ekf.P.copy())
                     t_logged = t_filter
-            if tc > end and not heap:
-                break
-        return self._log(st_t, st_x, st_P, inn)
+        # Every processed measurement but the first (which initialised the filter) has one innovation row.
+        return self._log(st_t, st_x[:len(st_t)], st_P[:len(st_t)], events[1:], rec_y, rec_S, rec_K, rec_nis,
+                         rec_acc)
 
-    def _log(self, st_t, st_x, st_P, inn) -> EstimateLog:
+    def _log(self, st_t, x, P, events, rec_y, rec_S, rec_K, rec_nis, rec_acc) -> EstimateLog:
         p = self.p
         m = len(st_t)
-        x = np.array(st_x).reshape(m, self.n)
-        P = np.array(st_P).reshape(m, self.n, self.n)
         if self.cfg.gyro_bias:
             bias = np.full((m, 6), np.nan)
             bias[:, 3:] = x[:, N_BASE:]
@@ -439,22 +491,41 @@ class RosFilter:
             bias, bias_cov = np.full((m, 6), np.nan), np.full((m, 6, 6), np.nan)
         states = StateTable(np.array(st_t, np.int64), x[:, 0:6].copy(), P[:, 0:6, 0:6].copy(), x[:, 6:12].copy(),
                             P[:, 6:12, 6:12].copy(), bias, bias_cov)
-        kmax = max((len(self.parts[r[1]].rows) for r in inn), default=1)
-        M = len(inn)
+        # Innovations: row j is events[j]; each part's rows are filled from its buffers at once. The log keeps
+        # what the sensor measured: two_d_mode's forced zero rows are fused (as robot_localization does) but
+        # left out of y, S and NIS, whose degrees of freedom would otherwise be wrong (gating used all rows).
+        M = len(events)
+        ev_part = events[:, 2] if M else np.zeros(0, np.int64)
+        used = [k for k, ys in enumerate(rec_y) if len(ys)]
+        kmax = max((len(self.parts[k].measured) for k in used), default=1)
         y = np.full((M, kmax), np.nan)
         S = np.full((M, kmax, kmax), np.nan)
         K = np.full((M, self.n, kmax), np.nan) if self.cfg.record_gain else None
         dim = np.zeros(M, np.int64)
-        for j, (_, k, yy, SS, KK, _, _) in enumerate(inn):
-            kk = yy.size
-            y[j, :kk], S[j, :kk, :kk], dim[j] = yy, SS, kk
-            if KK is not None and K is not None:
-                K[j, :, :kk] = KK
-        var_names = [",".join(part.variables) for part in self.parts]
-        table = InnovationTable(np.array([r[0] for r in inn], np.int64),
-                                np.array([self.parts[r[1]].topic for r in inn], dtype=str),
-                                np.array([var_names[r[1]] for r in inn], dtype=str), y, S, dim,
-                                np.array([r[5] for r in inn], float), np.array([r[6] for r in inn], bool), K)
+        nis = np.zeros(M)
+        acc = np.zeros(M, bool)
+        for k in used:
+            j = np.flatnonzero(ev_part == k)
+            mi = self.parts[k].measured
+            kk = len(mi)
+            yk = np.asarray(rec_y[k])[:, mi]
+            Sk = np.asarray(rec_S[k])[:, mi][:, :, mi]
+            y[j, :kk] = yk
+            S[j, :kk, :kk] = Sk
+            dim[j] = kk
+            nis[j] = np.einsum("mi,mi->m", yk, np.linalg.solve(Sk, yk[..., None])[..., 0]) if kk else 0.0
+            acc[j] = rec_acc[k]
+            if K is not None:                      # rejected measurements have no gain: their rows stay NaN
+                Kk = np.asarray(rec_K[k])[:, :, mi]
+                if rec_acc[k].all():
+                    K[j, :, :kk] = Kk
+                else:
+                    K[j[rec_acc[k]], :, :kk] = Kk[rec_acc[k]]
+        topics = np.array([part.topic for part in self.parts] or [""], dtype=str)
+        var_names = np.array([",".join(np.array(part.variables)[part.measured]) for part in self.parts] or [""],
+                             dtype=str)
+        table = InnovationTable(events[:, 1].astype(np.int64) if M else np.zeros(0, np.int64),
+                                topics[ev_part], var_names[ev_part], y, S, dim, nis, acc, K)
         meta = {"config": p.path, "state_names": list(STATE_NAMES) + (["bgx", "bgy", "bgz"] if self.cfg.gyro_bias
                                                                       else []),
                 "parts": {part.name: {"topic": part.topic, "variables": list(part.variables),

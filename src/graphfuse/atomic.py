@@ -9,6 +9,12 @@ import tempfile
 from pathlib import Path
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -16,6 +22,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        os.chmod(tmp, 0o666 & ~_umask())        # mkstemp's 0600 is not what a results file should be
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -37,6 +44,8 @@ def atomic_path(target: Path):
     try:
         staged = tmpdir / target.name
         yield staged
+        if staged.is_dir():
+            os.chmod(staged, 0o777 & ~_umask())
         if not staged.exists():
             raise FileNotFoundError(f"nothing was written to {staged}")
         if target.is_dir() and not target.is_symlink():

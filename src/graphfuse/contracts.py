@@ -54,6 +54,8 @@ _COV_OF[TWIST_COV] = {k: v for k, v in _COV_OF[ODOM].items() if v[0] == "twist_c
 # ---------------------------------------------------------------------------------------------------------
 # Report
 # ---------------------------------------------------------------------------------------------------------
+LATCHED_TOPICS = ("/tf_static", "/map")
+
 @dataclass
 class Finding:
     level: str          # "ok" | "warn" | "error"
@@ -551,7 +553,8 @@ def _check_topic(ctx: _Context, topic: Topic) -> None:
     rep.add("ok", name, "stamps", f"{len(topic)} messages, {rate}{jitter}, header->receive lag "
             f"{stats['lag_ms_median']:.1f} ms (min {stats['lag_ms_min']:.1f}, max {stats['lag_ms_max']:.1f})",
             **{k: stats[k] for k in ("count", "rate_hz", "jitter_ms", "lag_ms_median", "lag_ms_min", "lag_ms_max")})
-    static = name == "/tf_static"
+    # Latched topics (/tf_static, /map, or anything published once) have no rate: no stamp-order or gap checks.
+    static = name in LATCHED_TOPICS or len(topic) <= 1
     if stats["zero_stamps"]:
         rep.add("warn" if static else "error", name, "zero-stamp",
                 f"{stats['zero_stamps']} messages have a zero header stamp (a driver that never sets it)",

@@ -10,6 +10,16 @@ The graph's innovation: each new wheel factor's residual at insertion, evaluated
 the new keyframe, with S = the wheel factor's covariance + the preintegration covariance (yaw, x, y): the
 previous keyframe's own uncertainty cancels to first order in a relative measurement; the bias uncertainty
 over one keyframe interval is neglected.
+
+With `[scan] enabled` (estimator `smoother-scan`): a scan-match BetweenFactorPose3(X(k-N), X(k)) from 2D ICP
+(graphfuse.scanmatch) every N keyframes; its innovation is the ICP increment minus the wheel increment over
+the same interval, S = both covariances. A degenerate scan (corridor) keeps its inflated covariance along the
+unobservable direction and a diagnostic says so. With `[loop_closure] enabled` (iSAM2 only): every `every`
+keyframes, past keyframes inside a Mahalanobis gate of the current estimate are verified by ICP (fitness,
+RMSE, agreement with the prediction); an accepted one becomes a Cauchy-robust BetweenFactorPose3(X(j), X(k))
+(yaw, x, y) plus a Gaussian same-floor factor (relative roll, pitch, z); after the update a closure whose
+residual still fails a chi-square test is removed (iSAM2 removeFactorIndices). Every accepted, rejected and
+removed closure is a diagnostic.
 """
 from __future__ import annotations
 
@@ -18,6 +28,7 @@ import time
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
+from scipy.stats import chi2
 
 from graphfuse.estimate_log import (OK, WARN, DiagnosticRecorder, EstimateLog, InnovationRecorder,
                                     StateTable)
@@ -26,9 +37,11 @@ from graphfuse.smoother import factors
 from graphfuse.smoother.config import load_smoother_config
 from graphfuse.smoother.inputs import (detect_topics, imu_samples, imu_stream, integrate_twist,
                                        wheel_stream)
+from graphfuse.smoother.scan import DegeneracyReport, KeyframeScans, between, loop_params, planar
 from graphfuse.transforms import body_to_world_pose_covariance, matrix_to_rpy, parse_static_tf
 
 COVERED = 0.9   # fraction of a keyframe interval a sensor must cover for its factor to be added
+INJECTED_COV3 = np.diag([0.01, 0.01, 0.005]) ** 2   # a confident-looking closure, for injected (test) ones
 
 
 class Isam2Backend:
@@ -55,10 +68,20 @@ class Isam2Backend:
         self.gtsam_s += time.perf_counter() - t
         return out
 
-    def update(self, graph, values, stamps):
+    def update(self, graph, values, stamps, remove=()):
         t = time.perf_counter()
-        self._timed(self.isam.update, graph, values)
+        res = self._timed(self.isam.update, graph, values, list(remove))
         self.update_s.append(time.perf_counter() - t)
+        return list(res.getNewFactorsIndices())
+
+    def refine(self, n):
+        """Extra iterations after a large correction (a loop closure), relinearizing what moved."""
+        for _ in range(n):
+            self._timed(self.isam.update, gtsam.NonlinearFactorGraph(), gtsam.Values(), [], None, None, None, True)
+
+    def planar_trajectory(self, n):
+        est = self._timed(self.isam.calculateEstimate)
+        return np.array([planar(est.atPose3(X(k))) for k in range(n)])
 
     def pose(self, k):
         return self._timed(self.isam.calculateEstimatePose3, X(k))
@@ -89,9 +112,9 @@ class FixedLagBackend(Isam2Backend):
         self.leaving: dict[int, tuple] = {}
         self.next_out = 0
 
-    def update(self, graph, values, stamps):
+    def update(self, graph, values, stamps, remove=()):
         t = time.perf_counter()
-        self._timed(self.isam.update, graph, values, stamps)
+        self._timed(self.isam.update, graph, values, stamps, list(remove))
         self.update_s.append(time.perf_counter() - t)
         # One estimate of the whole (bounded) window per update: the typed single-key getters of the
         # fixed-lag smoother recompute it on every call.
@@ -107,6 +130,7 @@ class FixedLagBackend(Isam2Backend):
             self.leaving[k] = (self.pose(k), self.velocity(k), self.bias(k), self.marginal(X(k)), self.marginal(B(k)))
             del self.stamps[k]
             self.next_out += 1
+        return []
 
     def pose(self, k):
         return self.est.atPose3(X(k))
@@ -133,9 +157,11 @@ class BatchBackend:
         self.gtsam_s = 0.0
         self.update_s: list[float] = []
 
-    def update(self, graph, values, stamps):
+    def update(self, graph, values, stamps, remove=()):
+        first = self.graph.size()
         self.graph.push_back(graph)
         self.values.insert(values)
+        return list(range(first, self.graph.size()))
 
     # While collecting, the "estimate" is the initial guess (dead reckoning); batch has no online estimate.
     def pose(self, k):
@@ -154,6 +180,7 @@ class BatchBackend:
         t = time.perf_counter()
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(100)
+        params.setLinearSolverType("MULTIFRONTAL_QR")   # Cholesky meets the same weak bias directions as iSAM2
         result = gtsam.LevenbergMarquardtOptimizer(self.graph, self.values, params).optimize()
         marg = gtsam.Marginals(self.graph, result)
         out = [(result.atPose3(X(k)), result.atVector(V(k)), result.atConstantBias(B(k)),
@@ -232,6 +259,25 @@ def run_smoother(inputs: Recording, cfg: dict, name: str = "smoother") -> Estima
         dlog.add(t0, OK, name, n)
     stamp_ns = lambda ts: t0 + int(round(ts * 1e9))  # noqa: E731
     R_bi = imu.body_T_imu[:3, :3] if imu else np.eye(3)
+    sc, lc = cfg["scan"], cfg["loop_closure"]
+    scan_diag = []
+    scans = KeyframeScans(inputs, cfg, base, tf, t0, scan_diag) if sc["enabled"] else None
+    for t_ns, level, src, msg in scan_diag:
+        dlog.add(t_ns, level, src, msg)
+    lc_on = scans is not None and lc["enabled"]
+    if lc_on and cfg["solver"]["kind"] != "isam2":
+        dlog.add(t0, WARN, name, f"loop closures need iSAM2 (solver {cfg['solver']['kind']} marginalises old "
+                                 f"keyframes or has no online marginals): loop closure off")
+        lc_on = False
+    lp = loop_params(lc, cfg["keyframes"]["rate"])
+    injected: dict[int, list] = {}
+    for j, k, rel in cfg.get("_injected_closures", []):      # tests: wrong closures that skip verification
+        injected.setdefault(int(k), []).append((int(j), np.asarray(rel, float)))
+    degeneracy = DegeneracyReport(scans.name) if scans else None
+    closures: list[dict] = []
+    scan_stats = {"factors": 0, "failed": 0, "degenerate": 0}
+    last_closure_k = -10 ** 9
+    min_gap = int(round(lc["min_interval"] * cfg["keyframes"]["rate"]))
 
     def omega_body(t_kf, bias):
         if imu is not None:
@@ -266,7 +312,58 @@ def run_smoother(inputs: Recording, cfg: dict, name: str = "smoother") -> Estima
             cov_v = np.zeros((3, 3)) if mv is None else np.asarray(mv)
         states.add(stamp_ns(t_kf), nav_prev.pose(), nav_prev.velocity(), bias_prev, *last_cov,
                    omega_body(t_kf, bias_prev))
+        if scans is not None:          # the candidate gate needs each keyframe's estimate and world covariance
+            R = nav_prev.pose().rotation().matrix()
+            cw = np.full((6, 6), np.nan) if last_cov[0] is None else \
+                body_to_world_pose_covariance(R, matrix_to_rpy(R), np.asarray(last_cov[0]))
+            scans.remember(k, planar(nav_prev.pose()), cw)
 
+    def add_closure(j, k, t_kf, rel, cov3, kind, why):
+        """One loop closure: Cauchy-robust (yaw, x, y) factor + Gaussian same-floor factor, inserted and
+        refined; then the scan part is checked against its own covariance and removed from iSAM2 if it still
+        disagrees (a wrong closure the kernel only down-weighted)."""
+        nonlocal nav_prev, bias_prev
+        t_up = time.perf_counter()
+        before = backend.planar_trajectory(k + 1) if lc["record_trajectories"] else None
+        cov6 = factors.scan_covariance6(rel, cov3, lc["min_sigma_xy"], lc["min_sigma_yaw"])
+        f = factors.closure_factor(j, k, rel, cov6, lc["cauchy_k"])
+        g = gtsam.NonlinearFactorGraph()
+        g.add(f)
+        g.add(factors.same_floor_factor(j, k, lc["same_floor_roll_pitch_sigma"], lc["same_floor_z_sigma"]))
+        idx = backend.update(g, gtsam.Values(), {})[:1]     # only the scan part can be a wrong association
+        backend.refine(lc["extra_iterations"])
+        probe = gtsam.Values()
+        probe.insert(X(j), backend.pose(j))
+        probe.insert(X(k), backend.pose(k))
+        e = np.asarray(f.unwhitenedError(probe))[[2, 3, 4]]
+        c2 = float(e @ np.linalg.solve(cov6[2:5, 2:5], e))
+        gate = chi2.ppf(lc["post_gate"], 3)
+        removed = c2 > gate
+        if removed:
+            backend.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, remove=idx)
+            backend.refine(lc["extra_iterations"])
+            dlog.add(stamp_ns(t_kf), WARN, scans.name,
+                     f"loop closure X({j})-X({k}) ({kind}) removed after the update: residual chi2 {c2:.1f} > "
+                     f"{gate:.1f} (the Cauchy kernel down-weighted it; removed from iSAM2)")
+        else:
+            dlog.add(stamp_ns(t_kf), OK, scans.name, f"loop closure accepted X({j})-X({k}) ({kind}): {why}; "
+                                                    f"residual chi2 after the update {c2:.1f}")
+        nav_prev = gtsam.NavState(backend.pose(k), backend.velocity(k))
+        bias_prev = backend.bias(k)
+        traj = backend.planar_trajectory(k + 1)
+        for i in scans.pose2:                  # old keyframes moved: the next gate uses where they are now
+            scans.pose2[i] = traj[i]
+        entry = {"t": stamp_ns(t_kf), "j": j, "k": k, "kind": kind, "accepted": True, "removed": bool(removed),
+                 "chi2_after": c2, "reason": why, "update_s": time.perf_counter() - t_up}
+        if before is not None:
+            ts = [stamp_ns(t_start + i * dt) for i in range(k + 1)]
+            entry["before"] = [[t, *p] for t, p in zip(ts, before.tolist())]
+            entry["after"] = [[t, *p] for t, p in zip(ts, traj.tolist())]
+        closures.append(entry)
+        return not removed
+
+    if scans is not None:
+        scans.attach(0, t_start)
     log_online(0, t_start)
     imu_was, wheel_was = imu is not None, wheel is not None
     gap_start = {"imu": None, "wheel": None}
@@ -314,6 +411,29 @@ def run_smoother(inputs: Recording, cfg: dict, name: str = "smoother") -> Estima
             v_guess = guess.rotation().matrix() @ np.array([delta[0] / dt, delta[1] / dt, 0.0])
         else:
             v_guess = nav_prev.velocity()
+        n_every = sc["every"]
+        if scans is not None and scans.attach(k, b) and k % n_every == 0 and (k - n_every) in scans.points:
+            i = k - n_every
+            res = scans.match(i, k, between(scans.pose2[i], planar(guess)))
+            if np.all(np.isfinite(res.cov)) and res.fitness >= sc["min_fitness"]:
+                cov6_s = factors.scan_covariance6(res.pose, res.cov, sc["min_sigma_xy"], sc["min_sigma_yaw"])
+                graph.add(factors.scan_factor(i, k, res.pose, cov6_s))
+                scan_stats["factors"] += 1
+                scan_stats["degenerate"] += int(res.degenerate)
+                degeneracy.step(dlog, stamp_ns(b), res, i, k, sc["degenerate_sigma"])
+                if wheel is not None and cfg["solver"]["kind"] != "batch":
+                    # innovation: the ICP increment minus the wheel increment over the same interval
+                    wd, wP, wcov = integrate_twist(wheel, b - n_every * dt, b, cfg["wheel"]["timeout"])
+                    if wcov >= COVERED * n_every * dt:
+                        e = res.pose - wd
+                        e[2] = np.arctan2(np.sin(e[2]), np.cos(e[2]))
+                        S = res.cov + wP + np.diag([sc["min_sigma_xy"] ** 2] * 2 + [sc["min_sigma_yaw"] ** 2])
+                        innov.add(stamp_ns(b), scans.name, ("x", "y", "yaw"), e, S, True)
+            else:
+                scan_stats["failed"] += 1
+                if scan_stats["failed"] in (1, 10, 100, 1000):
+                    dlog.add(stamp_ns(b), WARN, scans.name, f"scan match X({i})->X({k}) not used (fitness "
+                             f"{res.fitness:.2f}, {res.n_inliers} inliers); {scan_stats['failed']} so far")
         for sensor, ok, was in (("imu", imu_ok, imu_was), ("wheel", wheel_ok, wheel_was)):
             topic = imu_name if sensor == "imu" else odom_name
             if topic is None:
@@ -334,6 +454,19 @@ def run_smoother(inputs: Recording, cfg: dict, name: str = "smoother") -> Estima
         nav_prev = gtsam.NavState(backend.pose(k), backend.velocity(k))
         bias_prev = backend.bias(k)
         log_online(k, b)
+        # loop closures: bounded to one search every `every` keyframes, one closure per `min_interval`
+        if lc_on and k in scans.points and k % lp.every == 0 and k - last_closure_k >= min_gap:
+            for j, res, ok, why, m2, pred in scans.closure_search(k, lp):
+                if ok:
+                    if add_closure(j, k, b, res.pose, res.cov, "verified", why):
+                        last_closure_k = k
+                else:
+                    dlog.add(stamp_ns(b), OK, scans.name, f"loop closure candidate X({j})-X({k}) rejected: {why}")
+                    closures.append({"t": stamp_ns(b), "j": j, "k": k, "kind": "verified", "accepted": False,
+                                     "removed": False, "reason": why})
+        if lc_on:
+            for j, rel in injected.get(k, []):
+                add_closure(j, k, b, rel, INJECTED_COV3, "injected", "injected by the caller, verification bypassed")
     smoothed = StateCollector()
     for k, (pose, vel, bias, cx, cb) in enumerate(backend.smoothed(n_kf)):
         t_kf = t_start + k * dt
@@ -346,6 +479,10 @@ def run_smoother(inputs: Recording, cfg: dict, name: str = "smoother") -> Estima
             "update_latency_ms": _latency_summary(backend.update_s),
             "imu_noise_density": [imu.gyro_density, imu.acc_density] if imu else None,
             "online_is_causal": cfg["solver"]["kind"] != "batch", "notes": notes}
+    if scans is not None:
+        meta["scan"] = {**scan_stats, "topic": scans.name, "matches": scans.n_matches, "match_s": scans.match_s,
+                        "keyframes_without_scan": scans.n_missing, "extra_iterations": lc["extra_iterations"]}
+        meta["closures"] = closures
     return EstimateLog(name, wheel.frame if wheel else "odom", base, online, innov.build(), dlog.build(),
                        smoothed_table, meta)
 
@@ -353,11 +490,13 @@ def run_smoother(inputs: Recording, cfg: dict, name: str = "smoother") -> Estima
 class SmootherEstimator:
     """Registry entry: `load_config(path, static_tf=(), **dotted_overrides)` then `run(inputs, config)`."""
 
-    def __init__(self, name: str, solver: str):
-        self.name, self.solver = name, solver
+    def __init__(self, name: str, solver: str, defaults: dict | None = None):
+        self.name, self.solver, self.defaults = name, solver, dict(defaults or {})
 
     def load_config(self, path: str | None = None, static_tf=(), **options):
         options.setdefault("solver.kind", self.solver)
+        for key, value in self.defaults.items():       # e.g. smoother-scan: scan + loop closure on
+            options.setdefault(key, value)
         cfg = load_smoother_config(path, **options)
         cfg["_static_tf"] = list(static_tf)
         return cfg

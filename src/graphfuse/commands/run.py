@@ -1,0 +1,62 @@
+"""graphfuse run [STUDY]: run a study (simulate -> check -> faults -> estimate -> evaluate), then write its summary
+and report. With no STUDY, the default study (scenarios/study_default.toml)."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from graphfuse.errors import GraphfuseError
+from graphfuse.progress import Progress
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("run", help="run a study: scenarios x faults x estimators, then its summary and report")
+    p.add_argument("study", nargs="?", default=None,
+                   help="study file or name (e.g. 'default' for scenarios/study_default.toml); default: the default study")
+    p.add_argument("--results", default="results", help="results root (default: results); output in RESULTS/<study>/")
+    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: the study's, 2)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the jobs on a Dask distributed scheduler, e.g. tcp://host:8786 (shared file system)")
+    p.add_argument("--force", action="store_true", help="rerun every job, even the up-to-date ones")
+    p.add_argument("--no-report", action="store_true", help="write the summary but not report.html")
+    p.set_defaults(func=run)
+
+
+def resolve_study(arg: str | None) -> Path:
+    from graphfuse.study import REPO_ROOT, find_default_study
+    if arg is None:
+        return find_default_study()
+    p = Path(arg)
+    if p.is_file():
+        return p
+    for base in (Path.cwd(), REPO_ROOT):
+        for cand in (base / "scenarios" / f"study_{arg}.toml", base / "scenarios" / f"{arg}.toml"):
+            if cand.is_file():
+                return cand
+    raise GraphfuseError(f"no study '{arg}': not a file, and no scenarios/study_{arg}.toml")
+
+
+def run(args) -> int:
+    from graphfuse import report, study, summary
+
+    if args.workers is not None and args.workers < 1:
+        raise GraphfuseError(f"--workers: expected an integer >= 1, found {args.workers}")
+    st = study.load_study(resolve_study(args.study))
+    plan = study.plan_study(st, args.results)
+    for note in plan.notes:
+        print(f"note: {note}", file=sys.stderr)
+    study.write_plan(plan)
+    where = f"on {args.scheduler}" if args.scheduler else f"on {args.workers or st.workers} local workers"
+    bar = Progress(f"study {st.name}: {len(plan.jobs)} jobs {where}", max(len(plan.jobs), 1))
+    res = study.run_plan(plan, workers=args.workers, scheduler=args.scheduler, force=args.force, progress=bar)
+    bar.close(f"({len(res.ran)} ran, {res.skipped} up to date, {len(res.failed)} failed)")
+    for f in res.failed:
+        print(f"failed: {f['label']}: {f['error']}", file=sys.stderr)
+    summary.write_summary(plan.results_dir)
+    print(f"wrote {plan.results_dir / 'summary.md'} and summary.json", file=sys.stderr)
+    if not args.no_report:
+        rbar = Progress(f"report {st.name}", 1)
+        out = report.write_report(plan.results_dir, progress=rbar, workers=args.workers or st.workers)
+        rbar.close()
+        print(f"wrote {out}", file=sys.stderr)
+    return 1 if res.failed else 0

@@ -1,0 +1,357 @@
+"""The study report: results/<study>/report.html, static and self-contained (PNG images embedded as base64).
+
+Plots only what the study saved: each job's log.npz (EstimateLog.load), series.npz (the evaluation's time series
+and the truth at the same stamps) and metrics.json, plus summary.json. Per scenario and fault case:
+trajectories against truth; error against time with a +-3 sigma envelope per estimator; NEES and NIS against time
+with their 95 % chi-square bands; innovations per sensor with +-2 sqrt(S); the gyro-z bias estimate against truth
+with +-2 sigma; dropout windows shaded on every time axis.
+"""
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from graphfuse.atomic import atomic_write_text
+from graphfuse.summary import build_summary, table_rows
+
+NS = 1_000_000_000
+MAX_POINTS = 1500          # per plotted line: enough for the eye, keeps the page small
+COLORS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive"]
+
+
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")           # files only, never a display
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _thin(n: int) -> np.ndarray:
+    return np.arange(n) if n <= MAX_POINTS else np.linspace(0, n - 1, MAX_POINTS).astype(int)
+
+
+def _png(fig) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=72)     # fixed layout: tight bboxes cost more than the plotting
+    _plt().close(fig)
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+def _layout(fig) -> None:
+    fig.subplots_adjust(left=0.06, right=0.99, bottom=0.08, top=0.94, wspace=0.18, hspace=0.45)
+
+
+def _chi2_band(dof: int, confidence: float = 0.95) -> tuple[float, float]:
+    from graphfuse.metrics import chi2_band
+    return chi2_band(int(dof), 1, confidence)
+
+
+class JobData:
+    """One job's saved results, loaded lazily."""
+
+    def __init__(self, folder: Path, row: dict):
+        self.folder, self.row = folder, row
+        self.metrics = json.loads((folder / "metrics.json").read_text())
+        self.start_ns = int(self.metrics.get("start_ns", 0))
+        self.windows = self.metrics.get("fault_windows_s") or []
+        self._log = self._series = None
+
+    @property
+    def ok(self) -> bool:
+        return self.metrics.get("status") == "ok" and (self.folder / "log.npz").is_file() \
+            and (self.folder / "series.npz").is_file()
+
+    @property
+    def log(self):
+        if self._log is None:
+            from graphfuse.estimate_log import EstimateLog
+            self._log = EstimateLog.load(self.folder / "log.npz")
+        return self._log
+
+    @property
+    def series(self) -> dict:
+        if self._series is None:
+            with np.load(self.folder / "series.npz", allow_pickle=False) as z:
+                self._series = {k: z[k] for k in z.files}
+        return self._series
+
+    def ts(self, t_ns) -> np.ndarray:
+        return (np.asarray(t_ns, np.int64) - self.start_ns) / NS
+
+
+def _shade(ax, windows) -> None:
+    for a, b in windows:
+        ax.axvspan(a, b, color="0.6", alpha=0.25, lw=0)
+
+
+# --------------------------------------------------------------------------------------------- figures
+def fig_trajectory(jobs: list[JobData]) -> str:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.5, 5.0))
+    s = jobs[0].series
+    ax.plot(s["truth.pose"][:, 0], s["truth.pose"][:, 1], "k-", lw=2.2, alpha=0.5, label="truth")
+    for i, j in enumerate(jobs):
+        p = j.log.states.pose
+        k = _thin(len(p))
+        ax.plot(p[k, 0], p[k, 1], "-", color=COLORS[i % len(COLORS)], lw=1.2, label=j.row["estimator"])
+        if j.log.smoothed is not None and len(j.log.smoothed):
+            q = j.log.smoothed.pose
+            k = _thin(len(q))
+            ax.plot(q[k, 0], q[k, 1], "--", color=COLORS[i % len(COLORS)], lw=1.0,
+                    label=f"{j.row['estimator']} (smoothed)")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("trajectory (x-y) against truth")
+    return _png(fig)
+
+
+def fig_errors(jobs: list[JobData]) -> str:
+    plt = _plt()
+    fig, axes = plt.subplots(len(jobs), 3, figsize=(12, 2.3 * len(jobs) + 0.6), squeeze=False, sharex=True)
+    names = ("x (m)", "y (m)", "yaw (deg)")
+    for r, j in enumerate(jobs):
+        s = j.series
+        if "online.t" not in s:
+            continue
+        t = j.ts(s["online.t"])
+        k = _thin(len(t))
+        for c, (idx, name) in enumerate(zip((0, 1, 5), names)):
+            scale = 180 / math.pi if idx == 5 else 1.0
+            e, sg = s["online.err"][k, idx] * scale, s["online.sigma"][k, idx] * scale
+            ax = axes[r, c]
+            ax.fill_between(t[k], -3 * sg, 3 * sg, color=COLORS[r % len(COLORS)], alpha=0.2, lw=0, label="±3σ")
+            ax.plot(t[k], e, color=COLORS[r % len(COLORS)], lw=1.0, label="error")
+            ax.axhline(0, color="k", lw=0.5)
+            _shade(ax, j.windows)
+            ax.grid(alpha=0.3)
+            ax.set_title(f"{j.row['estimator']}: {name} error", fontsize=9)
+            if r == len(jobs) - 1:
+                ax.set_xlabel("t (s)")
+        axes[r, 0].legend(fontsize=7, loc="upper left")
+    _layout(fig)
+    return _png(fig)
+
+
+def fig_consistency(jobs: list[JobData], confidence: float = 0.95) -> str:
+    plt = _plt()
+    fig, axes = plt.subplots(len(jobs), 2, figsize=(12, 2.4 * len(jobs) + 0.6), squeeze=False, sharex=True)
+    lo3, hi3 = _chi2_band(3, confidence)
+    for r, j in enumerate(jobs):
+        s, ax = j.series, axes[r, 0]
+        if "online.nees" in s:
+            t, v = j.ts(s["online.t"]), s["online.nees"]
+            k = _thin(len(t))
+            ax.semilogy(t[k], np.clip(v[k], 1e-4, None), color=COLORS[r % len(COLORS)], lw=0.8, label="NEES")
+            ax.axhspan(lo3, hi3, color="tab:green", alpha=0.15, lw=0, label=f"{confidence:.0%} χ²(3) band")
+            ax.axhline(3.0, color="tab:green", lw=0.8, ls="--")
+        _shade(ax, j.windows)
+        ax.set_title(f"{j.row['estimator']}: NEES (x, y, yaw)", fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper left")
+        ax = axes[r, 1]
+        inn = j.log.innovations
+        if inn is not None and len(inn):
+            for c, sensor in enumerate(sorted(set(inn.sensor.tolist()))):
+                m = inn.sensor == sensor
+                t, v, dim = j.ts(inn.t[m]), inn.nis[m], inn.dim[m]
+                k = _thin(len(t))
+                col = COLORS[(c + 3) % len(COLORS)]
+                ax.semilogy(t[k], np.clip(v[k], 1e-4, None), ".", ms=1.5, color=col, label=f"{sensor} NIS")
+                for d in np.unique(dim):
+                    lo, hi = _chi2_band(int(d), confidence)
+                    ax.axhline(lo, color=col, lw=0.8, ls="--")
+                    ax.axhline(hi, color=col, lw=0.8, ls="--", label=f"{confidence:.0%} χ²({int(d)}) band")
+        _shade(ax, j.windows)
+        ax.set_title(f"{j.row['estimator']}: NIS per sensor", fontsize=9)
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7, loc="upper left", markerscale=4)
+        if r == len(jobs) - 1:
+            axes[r, 0].set_xlabel("t (s)")
+            axes[r, 1].set_xlabel("t (s)")
+    _layout(fig)
+    return _png(fig)
+
+
+def fig_innovations(jobs: list[JobData]) -> str | None:
+    plt = _plt()
+    sensors = sorted({s for j in jobs if j.log.innovations is not None for s in j.log.innovations.sensor.tolist()})
+    if not sensors:
+        return None
+    fig, axes = plt.subplots(len(jobs), len(sensors), figsize=(6 * len(sensors), 2.4 * len(jobs) + 0.6),
+                             squeeze=False, sharex=True)
+    for r, j in enumerate(jobs):
+        inn = j.log.innovations
+        for c, sensor in enumerate(sensors):
+            ax = axes[r, c]
+            ax.set_title(f"{j.row['estimator']}: {sensor} innovations (±2√S)", fontsize=9)
+            ax.grid(alpha=0.3)
+            _shade(ax, j.windows)
+            if inn is None or not np.any(inn.sensor == sensor):
+                continue
+            sub = inn.for_sensor(sensor)
+            order = np.argsort(sub.t, kind="stable")
+            t = j.ts(sub.t[order])
+            names = str(sub.variables[order[0]]).split(",") if len(order) else []
+            for q, name in enumerate(names[: sub.y.shape[1]]):
+                y = sub.y[order, q]
+                sd = np.sqrt(np.clip(sub.S[order, q, q], 0, None))
+                if not np.any(np.abs(y[np.isfinite(y)]) > 1e-12):
+                    continue        # rows forced to zero (e.g. two_d_mode): nothing to see
+                k = _thin(len(t))
+                col = COLORS[q % len(COLORS)]
+                ax.fill_between(t[k], -2 * sd[k], 2 * sd[k], color=col, alpha=0.12, lw=0)
+                ax.plot(t[k], y[k], ".", ms=1.5, color=col, label=name)
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=7, loc="upper left", markerscale=4)
+            if r == len(jobs) - 1:
+                ax.set_xlabel("t (s)")
+    _layout(fig)
+    return _png(fig)
+
+
+def fig_bias(jobs: list[JobData]) -> str | None:
+    with_bias = [j for j in jobs if np.isfinite(j.log.states.bias[:, 5]).any()]
+    s0 = jobs[0].series
+    if not with_bias or "truth.gyro_bias" not in s0:
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(12, 3.2))
+    tt = jobs[0].ts(s0["truth.gyro_bias.t"])
+    ax.plot(tt, 1000 * s0["truth.gyro_bias"][:, 2], "k-", lw=2, alpha=0.5, label="truth")
+    for i, j in enumerate(jobs):
+        if j not in with_bias:
+            continue
+        st = j.log.states
+        t = j.ts(st.t)
+        k = _thin(len(t))
+        b = 1000 * st.bias[k, 5]
+        sd = 1000 * np.sqrt(np.clip(st.bias_cov[k, 5, 5], 0, None))
+        col = COLORS[i % len(COLORS)]
+        ax.fill_between(t[k], b - 2 * sd, b + 2 * sd, color=col, alpha=0.2, lw=0)
+        ax.plot(t[k], b, color=col, lw=1.0, label=f"{j.row['estimator']} (±2σ)")
+    _shade(ax, jobs[0].windows)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("gyro z bias (mrad/s)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("gyro-z bias estimate against truth")
+    return _png(fig)
+
+
+# --------------------------------------------------------------------------------------------- page
+CSS = """body{font-family:sans-serif;margin:1.5em;max-width:1400px}table{border-collapse:collapse;font-size:12px}
+td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}td:nth-child(-n+3),th{text-align:left}
+th{background:#eee}img{max-width:100%;display:block;margin:0.5em 0}h3{margin-top:1.5em}.note{color:#555}
+.na{color:#999}"""
+
+
+def _table_html(summary: dict) -> str:
+    head, body = table_rows(summary)
+    out = ["<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head) + "</tr>"]
+    for cells in body:
+        out.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>")
+    return "\n".join(out) + "</table>"
+
+
+def _img(b64: str, alt: str) -> str:
+    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{b64}">'
+
+
+def _section(results_dir: str, scen: str, fault: str, seed, rows: list[dict], case: dict, na: list, multi: bool) -> str:
+    """The HTML of one (scenario, fault[, seed]) section with its figures (pure: runs in a worker process)."""
+    results_dir = Path(results_dir)
+    jobs = []
+    for r in rows:
+        folder = results_dir / r["dir"]
+        if (folder / "metrics.json").is_file():
+            j = JobData(folder, r)
+            if j.ok:
+                jobs.append(j)
+    title = f"{scen} / {fault}" + (f" / seed {seed}" if multi else "")
+    parts = [f"<h2 id='{html.escape(scen)}-{html.escape(fault)}'>{html.escape(title)}</h2>"]
+    inject = "; ".join(" ".join(f"{k}={v}" for k, v in f.items()) for f in case.get("inject", []))
+    parts.append(f"<p>{html.escape(case.get('description', ''))}"
+                 + (f" <code>{html.escape(inject)}</code>" if inject else "") + "</p>")
+    if jobs and jobs[0].windows:
+        parts.append("<p class='note'>dropout windows (s from bag start): " + ", ".join(
+            f"{a:.1f}–{b:.1f}" for a, b in jobs[0].windows) + "</p>")
+    for r in rows:
+        if r.get("status") != "ok":
+            parts.append(f"<p class='na'>{html.escape(r['estimator'])}: {html.escape(str(r.get('status')))} "
+                         f"{html.escape(r.get('error', ''))}</p>")
+    for f, e in na:
+        if f == fault:
+            parts.append(f"<p class='na'>{html.escape(e)}: n/a (this case has no config variant for it)</p>")
+    if not jobs:
+        return "\n".join(parts)
+    parts.append("<h3>Trajectories</h3>" + _img(fig_trajectory(jobs), f"{title} trajectories"))
+    parts.append("<h3>Error against time, ±3σ</h3>" + _img(fig_errors(jobs), f"{title} errors"))
+    parts.append("<h3>NEES and NIS against time</h3>" + _img(fig_consistency(jobs), f"{title} NEES and NIS"))
+    inn = fig_innovations(jobs)
+    if inn:
+        parts.append("<h3>Innovations per sensor</h3>" + _img(inn, f"{title} innovations"))
+    bias = fig_bias(jobs)
+    if bias:
+        parts.append("<h3>Gyro bias</h3>" + _img(bias, f"{title} gyro bias"))
+    return "\n".join(parts)
+
+
+def _section_star(args) -> str:
+    return _section(*args)
+
+
+def build_report(results_dir: str | Path, progress=None, workers: int = 1) -> str:
+    """The report page; `workers` > 1 draws the sections in that many processes."""
+    results_dir = Path(results_dir)
+    summary = build_summary(results_dir)
+    st = json.loads((results_dir / "study.json").read_text())
+    desc = {f["name"]: f for f in st["faults"]}
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>graphfuse study {html.escape(summary['study'])}"
+             f"</title><style>{CSS}</style></head><body>",
+             f"<h1>graphfuse study <code>{html.escape(summary['study'])}</code></h1>",
+             f"<p>{html.escape(summary.get('description', ''))}</p>"]
+    for n in summary.get("notes") or []:
+        parts.append(f"<p class='note'>note: {html.escape(n)}</p>")
+    parts += ["<h2>Summary</h2>", "<p class='note'>Online estimates. NEES on (x, y, yaw), honest ≈ 3; "
+              "bands are per-sample two-sided 95 % chi-square bands. Grey spans on time plots: dropout windows.</p>",
+              _table_html(summary)]
+    groups: dict[tuple, list[dict]] = {}
+    for r in summary["rows"]:
+        groups.setdefault((r["scenario"], r["fault"], r.get("seed")), []).append(r)
+    tasks = [(str(results_dir), scen, fault, seed, rows, desc.get(fault, {}), summary.get("not_applicable", []),
+              len({r.get("seed") for r in summary["rows"] if r["scenario"] == scen}) > 1)
+             for (scen, fault, seed), rows in groups.items()]
+    sections = []
+    if workers > 1 and len(tasks) > 1:
+        import concurrent.futures as cf
+        import multiprocessing
+        with cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            for i, sec in enumerate(pool.map(_section_star, tasks)):
+                sections.append(sec)
+                if progress:
+                    progress(i + 1, len(tasks))
+    else:
+        for i, t in enumerate(tasks):
+            sections.append(_section(*t))
+            if progress:
+                progress(i + 1, len(tasks))
+    parts += sections
+    parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def write_report(results_dir: str | Path, output: str | Path | None = None, progress=None, workers: int = 1) -> Path:
+    results_dir = Path(results_dir)
+    out = Path(output) if output else results_dir / "report.html"
+    atomic_write_text(out, build_report(results_dir, progress, workers))
+    return out

@@ -1,0 +1,231 @@
+"""The study summary: one row per (scenario, fault, estimator[, seed]) from the saved job folders.
+
+Reads results/<study>/study.json and each job's metrics.json; writes results/<study>/summary.json (every row with
+its numbers in SI units: m, rad, s) and summary.md (the same table, headings in degrees where a reader thinks in
+degrees). No maths here beyond picking and combining numbers graphfuse.metrics computed.
+
+Columns (online estimate):
+- ate_m: RMSE of the position error; ate_se2_m: after SE(2) alignment; ate_smoothed_m: the smoother's final estimate
+- heading_final_rad, heading_final_sigma_rad: yaw error and its sigma at the last truth stamp
+- nees_mean, nees_in_band: mean (x, y, yaw) NEES (3 dof; 3 when honest) and share of samples inside the per-sample
+  95 % chi-square band
+- nis_in_band: share of innovations inside their per-sample band, over all sensors (per sensor in `nis`);
+  nis_mean_per_dof_max: the largest mean NIS / dof of any sensor (honest ~1)
+- coverage_2sigma: share of samples inside the 2-sigma (x, y, yaw) ellipsoid (0.954 when honest)
+- lag_s: turn lag of the estimated yaw rate behind the true one
+- innovation_rho1: largest |lag-1 autocorrelation| of any normalised innovation component (white: ~0);
+  innovation_rho1_yaw: per sensor, the lag-1 autocorrelation of its yaw / yaw-rate innovation (a time offset
+  between the IMU and the wheels shows up here)
+- recovery_s: time after the end of a dropout until position error, heading error and NEES are all back in their
+  pre-dropout band (recovery_{position,heading,nees}_s each; None: never within the data; without an absolute
+  sensor the position error of dead-reckoning fusion cannot come back, so "never" there is the honest answer);
+  sigma_yaw_t0_rad / sigma_yaw_t1_rad: yaw sigma at the dropout's start and end
+- gyro_bias_error_z, gyro_bias_sigma_z: final gyro-z bias error and its sigma (estimators with a bias state)
+- runtime_s: estimator run time (wall clock; the only column that differs between identical runs)
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from graphfuse.atomic import atomic_write_text
+from graphfuse.errors import GraphfuseError
+
+NONDETERMINISTIC = ("runtime_s",)
+
+
+def _get(d, *path):
+    for p in path:
+        if d is None:
+            return None
+        if isinstance(d, list):
+            d = d[p] if isinstance(p, int) and -len(d) <= p < len(d) else None
+        else:
+            d = d.get(p)
+    return d
+
+
+def row_from_metrics(rec: dict) -> dict:
+    """The summary row of one job's metrics.json record."""
+    job = rec.get("job", {})
+    row = {"scenario": job.get("scenario"), "fault": job.get("fault"), "estimator": job.get("estimator"),
+           "seed": job.get("seed"), "status": rec.get("status")}
+    if rec.get("status") != "ok":
+        row["error"] = rec.get("error", "")
+        return row
+    m = rec["metrics"]
+    on = m["online"]
+    row.update({
+        "ate_m": _get(on, "ate", "rmse"),
+        "ate_se2_m": _get(on, "ate_se2", "rmse"),
+        "ate_smoothed_m": _get(m, "smoothed", "ate", "rmse"),
+        "rpe_trans_m": _get(on, "rpe", "trans_rmse"),
+        "heading_final_rad": _get(on, "heading", "final"),
+        "heading_final_sigma_rad": _get(on, "heading", "final_sigma"),
+        "heading_rmse_rad": _get(on, "heading", "rmse"),
+        "nees_mean": _get(on, "nees", "mean"),
+        "nees_in_band": _get(on, "nees", "fraction_in_band"),
+        "coverage_2sigma": _get(on, "coverage", "mahalanobis", "2"),
+        "lag_s": _get(on, "turn_lag", "lag_s"),
+        "runtime_s": rec.get("runtime_s"),
+    })
+    nis, n_tot, n_in = {}, 0, 0.0
+    for sensor, s in sorted((m.get("nis") or {}).items()):
+        nis[sensor] = {"n": s.get("n"), "mean": s.get("mean"), "in_band": s.get("fraction_in_band"),
+                       "accepted": s.get("accepted_fraction")}
+        if s.get("n") and s.get("fraction_in_band") is not None:
+            n_tot += s["n"]
+            n_in += s["n"] * s["fraction_in_band"]
+    row["nis_in_band"] = n_in / n_tot if n_tot else None
+    per_dof = [c.get("mean_per_dof") for s in (m.get("nis") or {}).values() for c in (s.get("by_dim") or {}).values()
+               if c.get("mean_per_dof") is not None]
+    row["nis_mean_per_dof_max"] = max(per_dof, default=None)
+    row["nis"] = nis
+    rho = {}
+    for sensor, comps in sorted((m.get("innovations") or {}).items()):
+        for var, st in sorted(comps.items()):
+            r1 = _get(st, "autocorrelation", 0)
+            if r1 is not None:
+                rho[f"{sensor}:{var}"] = r1
+    row["innovation_rho1"] = max((abs(v) for v in rho.values()), default=None)
+    row["innovation_rho1_by_component"] = rho
+    yaw: dict[str, float] = {}      # per sensor, the yaw / yaw-rate component with the largest |rho1|
+    for comp, v in rho.items():
+        sensor, _, var = comp.rpartition(":")
+        if var in ("yaw", "vyaw") and (sensor not in yaw or abs(v) > abs(yaw[sensor])):
+            yaw[sensor] = v
+    row["innovation_rho1_yaw"] = yaw
+    drop = _get(on, "dropouts", 0)
+    row["recovery_s"] = _get(drop, "recovery_s")
+    row["recovered"] = _get(drop, "recovered")
+    for part in ("position", "heading", "nees"):
+        row[f"recovery_{part}_s"] = _get(drop, part, "recovery_s")
+    row["sigma_yaw_t0_rad"] = _get(drop, "sigma_yaw_at_t0")
+    row["sigma_yaw_t1_rad"] = _get(drop, "sigma_yaw_at_t1")
+    row["gyro_bias_error_z"] = _get(on, "gyro_bias", "final_error", 2)
+    row["gyro_bias_sigma_z"] = _get(on, "gyro_bias", "final_sigma", 2)
+    row["transform_age_mean_s"] = _get(m, "transform_age", "mean")
+    chk = _get(rec, "check", "faulted", "summary") or {}
+    row["check_warn"], row["check_error"] = chk.get("warn"), chk.get("error")
+    row["check_codes"] = sorted({f["code"] for f in _get(rec, "check", "faulted", "findings") or []})
+    return row
+
+
+def load_study_json(results_dir: Path) -> dict:
+    p = Path(results_dir) / "study.json"
+    if not p.is_file():
+        raise GraphfuseError(f"{results_dir}: not a study results folder (no study.json; run `graphfuse run` first)")
+    return json.loads(p.read_text())
+
+
+def build_summary(results_dir: str | Path) -> dict:
+    """Rows in the study's order (scenario, fault, estimator); missing job folders are rows with status 'missing'."""
+    results_dir = Path(results_dir)
+    st = load_study_json(results_dir)
+    rows = []
+    for j in st["jobs"]:
+        p = results_dir / j["dir"] / "metrics.json"
+        if p.is_file():
+            rec = json.loads(p.read_text())
+            row = row_from_metrics(rec)
+            if _get(rec, "job", "key") != j["key"]:
+                row["stale"] = True       # from an older version of the inputs or code
+        else:
+            row = {k: j[k] for k in ("scenario", "fault", "estimator", "seed")} | {"status": "missing"}
+        row["dir"] = j["dir"]
+        rows.append(row)
+    return {"study": st["name"], "description": st.get("description", ""), "scenarios": st["scenarios"],
+            "faults": [f["name"] for f in st["faults"]], "estimators": st["estimators"], "notes": st["notes"],
+            "not_applicable": st.get("not_applicable", []), "rows": rows}
+
+
+# --------------------------------------------------------------------------------------------- markdown
+def _f(v, fmt="{:.3f}", scale=1.0):
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "–"
+    return fmt.format(v * scale)
+
+
+def _short(topic: str) -> str:
+    """/wheel/odom -> wheel, /imu/data -> imu: enough to tell a study's sensors apart in a table cell."""
+    return next((p for p in topic.split("/") if p), topic)
+
+
+def _pct(v):
+    return _f(v, "{:.0f}%", 100.0)
+
+
+MD_COLUMNS = [
+    ("ATE m", lambda r: _f(r.get("ate_m"))),
+    ("ATE smoothed m", lambda r: _f(r.get("ate_smoothed_m"))),
+    ("final heading err deg (±1σ)", lambda r: "–" if r.get("heading_final_rad") is None else
+     f"{math.degrees(r['heading_final_rad']):+.2f} (±{_f(r.get('heading_final_sigma_rad'), '{:.2f}', 180 / math.pi)})"),
+    ("mean NEES (3)", lambda r: _f(r.get("nees_mean"), "{:.2f}")),
+    ("NEES in band", lambda r: _pct(r.get("nees_in_band"))),
+    ("NIS in band", lambda r: _pct(r.get("nis_in_band"))),
+    ("2σ coverage", lambda r: _pct(r.get("coverage_2sigma"))),
+    ("lag ms", lambda r: _f(r.get("lag_s"), "{:.0f}", 1000.0)),
+    ("yaw innovation ρ1 per sensor", lambda r: ", ".join(
+        f"{_short(k)} {v:+.2f}" for k, v in sorted((r.get("innovation_rho1_yaw") or {}).items())) or "–"),
+    ("NIS mean/dof (worst sensor)", lambda r: _f(r.get("nis_mean_per_dof_max"), "{:.2f}")),
+    ("recovery s: NEES / heading / position", lambda r: "–" if r.get("sigma_yaw_t0_rad") is None else
+     " / ".join("never" if r.get(f"recovery_{p}_s") is None else _f(r.get(f"recovery_{p}_s"), "{:.1f}")
+                for p in ("nees", "heading", "position"))),
+    ("σyaw dropout start→end deg", lambda r: "–" if r.get("sigma_yaw_t0_rad") is None else
+     f"{math.degrees(r['sigma_yaw_t0_rad']):.2f}→{math.degrees(r['sigma_yaw_t1_rad']):.2f}"),
+    ("gyro-z bias err mrad/s (±1σ)", lambda r: "–" if r.get("gyro_bias_error_z") is None else
+     f"{1000 * r['gyro_bias_error_z']:+.2f} (±{_f(r.get('gyro_bias_sigma_z'), '{:.2f}', 1000.0)})"),
+    ("runtime s", lambda r: _f(r.get("runtime_s"), "{:.2f}")),
+]
+
+
+def table_rows(summary: dict) -> tuple[list[str], list[list[str]]]:
+    """Header and cells of the summary table (shared by summary.md and the report)."""
+    head = ["scenario", "fault", "estimator"] + [c for c, _ in MD_COLUMNS]
+    multi_seed = any(len({r.get("seed") for r in summary["rows"] if r["scenario"] == s}) > 1
+                     for s in {r["scenario"] for r in summary["rows"]})
+    if multi_seed:
+        head.insert(3, "seed")
+    body = []
+    for r in summary["rows"]:
+        cells = [r["scenario"], r["fault"], r["estimator"]] + ([str(r.get("seed"))] if multi_seed else [])
+        if r.get("status") != "ok":
+            cells += [f"{r.get('status')}: {r.get('error', '')}"[:120]] + [""] * (len(MD_COLUMNS) - 1)
+        else:
+            cells += [fn(r) for _, fn in MD_COLUMNS]
+        if r.get("stale"):
+            cells[2] += " (stale)"
+        body.append(cells)
+    return head, body
+
+
+def to_markdown(summary: dict) -> str:
+    head, body = table_rows(summary)
+    lines = [f"# Study `{summary['study']}`", ""]
+    if summary.get("description"):
+        lines += [summary["description"], ""]
+    lines += ["Online estimates against ground truth. NEES on (x, y, yaw), 3 dof: honest ≈ 3; bands are the "
+              "per-sample two-sided 95 % chi-square bands (honest ≈ 95 % in band). Columns are explained in "
+              "`graphfuse.summary`; every number is in summary.json.", ""]
+    lines.append("| " + " | ".join(head) + " |")
+    lines.append("|" + "|".join("---" for _ in head) + "|")
+    for cells in body:
+        lines.append("| " + " | ".join(c.replace("|", "/") for c in cells) + " |")
+    notes = list(summary.get("notes") or [])
+    if notes:
+        lines += ["", "Notes:", ""] + [f"- {n}" for n in notes]
+    return "\n".join(lines) + "\n"
+
+
+def write_summary(results_dir: str | Path) -> dict:
+    results_dir = Path(results_dir)
+    s = build_summary(results_dir)
+    atomic_write_text(results_dir / "summary.json", json.dumps(s, indent=1, sort_keys=True, allow_nan=False) + "\n")
+    atomic_write_text(results_dir / "summary.md", to_markdown(s))
+    return s
+
+
+def comparable(row: dict) -> dict:
+    """A row without its wall-clock columns: what two runs of the same job must agree on."""
+    return {k: v for k, v in row.items() if k not in NONDETERMINISTIC}
