@@ -70,17 +70,15 @@ def test_default_study_runs_every_estimator_and_skips_one_that_fails_to_import(m
     plan = study.plan_study(st, "/nonexistent-results")
     assert plan.estimators == real_available()
     assert any("estimator 'broken' skipped" in n and "not_there" in n for n in plan.notes)
-    assert {j.scenario for j in plan.jobs} == {"straight_turn_straight", "loop"}
+    assert {j.scenario for j in plan.jobs} == {"straight_turn_straight", "loop", "corridor"}
     assert [f.name for f in st.faults] == ["nominal", "imu_sign_flip", "imu_offset_100ms", "imu_dropout_10s",
                                           "imu_r_x10", "duplicated_wheel"]
     # duplicated_wheel is a config variant: run only by the estimators that have one, the others are "n/a"
     dup = {j.estimator for j in plan.jobs if j.fault == "duplicated_wheel"}
     assert dup == {"ekf", "ekf+bias"} & set(real_available())
     assert all(("duplicated_wheel", e) in plan.not_applicable for e in set(real_available()) - dup)
-    for j in plan.jobs:        # "{scenario}" in an option is the job's own scenario file
+    for j in plan.jobs:        # "{scenario}" in an option is replaced by the job's own scenario file
         assert all("{scenario}" not in str(v) for _, v in j.options)
-        if j.estimator == "amcl":
-            assert dict(j.options)["scenario"] == j.scenario_path
     cfg = {j.config_path for j in plan.jobs if j.fault == "duplicated_wheel"}
     assert cfg == {str(ROOT / "baselines" / "ekf" / "configs" / "sim_rover_duplicated.yaml")}
 

@@ -25,7 +25,7 @@ def one_line(e: BaseException) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="graphfuse", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="graphfuse", description="Simulate, check, fault, estimate and evaluate ground-rover state estimators (GTSAM smoother, robot_localization-style EKF, AMCL).")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in COMMANDS:

@@ -4,7 +4,7 @@ Every key has a default, so the smoother runs on any bag without a config file.
 """
 from __future__ import annotations
 
-from graphfuse.config import F, I, S, V, load_toml, validate
+from graphfuse.config import B, F, I, S, V, load_toml, validate
 
 SCHEMA = {
     "topics": {
@@ -52,6 +52,44 @@ SCHEMA = {
         "yaw_sigma": F(1e-4, min=1e-9, max=10.0),
         "roll_pitch_sigma": F(0.01, min=1e-9, max=10.0),
         "velocity_sigma": F(0.05, min=1e-9, max=100.0),
+    },
+    "scan": {
+        "enabled": B(False, help="scan-match factors between keyframes (the smoother-scan estimator sets it)"),
+        "topic": S("", help="sensor_msgs/LaserScan topic; empty: the only one"),
+        "every": I(1, min=1, max=100, help="a scan-match factor X(k-N) -> X(k) every N keyframes"),
+        "max_offset": F(0.02, min=0.0, max=1.0, help="s: largest scan-stamp to keyframe-time offset used"),
+        "max_correspondence": F(0.5, min=0.01, max=10.0, help="m"),
+        "degenerate_ratio": F(1e-2, min=0.0, max=1.0, help="Hessian eigenvalue ratio below which a direction "
+                                                           "is unobservable"),
+        "degenerate_sigma": F(10.0, min=1e-3, max=1e4, help="m: sigma reported along an unobservable direction"),
+        "covariance_scale": F(1.4, min=1e-3, max=1e3, help="on sigma^2 H^-1; 1.4 from Monte-Carlo re-matching"),
+        "min_sigma_xy": F(1e-3, min=1e-9, max=1.0, help="m, added to the ICP covariance"),
+        "min_sigma_yaw": F(1e-3, min=1e-9, max=1.0, help="rad, added: bounds the information (ICP yaw bias ~ 0.3 mrad)"),
+        "min_fitness": F(0.5, min=0.0, max=1.0, help="below it the match is not used"),
+    },
+    "loop_closure": {
+        "enabled": B(False),
+        "every": I(10, min=1, max=10000, help="keyframes between closure searches (bounds the cost)"),
+        "min_separation": F(15.0, min=0.0, max=1e6, help="s: a candidate is at least this much older"),
+        "overlap_radius": F(1.0, min=0.0, max=100.0, help="m: poses this far apart still see the same walls"),
+        "gate": F(0.99, min=0.5, max=0.999999, help="chi-square probability of the candidate gate"),
+        "max_candidates": I(2, min=1, max=50),
+        "min_fitness": F(0.7, min=0.0, max=1.0),
+        "max_rmse": F(0.05, min=0.001, max=10.0, help="m"),
+        "agreement_gate": F(0.999, min=0.5, max=0.999999999, help="ICP vs predicted relative pose"),
+        "cauchy_k": F(2.0, min=0.01, max=100.0, help="Cauchy kernel width, sigmas"),
+        "post_gate": F(0.999, min=0.5, max=0.999999999, help="after the update, remove a closure whose "
+                                                            "residual chi2 (3 dof) is above this quantile"),
+        "min_sigma_xy": F(0.02, min=1e-6, max=10.0, help="m, added to a closure's ICP covariance"),
+        "min_sigma_yaw": F(0.01, min=1e-6, max=10.0, help="rad, added"),
+        "allow_degenerate": B(True, help="a degenerate (corridor) match may close its observable directions"),
+        "same_floor_z_sigma": F(0.01, min=1e-6, max=1e3, help="m: relative z of a revisit (planar rover); "
+                                                              "1e3 turns the same-floor factor off"),
+        "same_floor_roll_pitch_sigma": F(0.005, min=1e-6, max=1e3, help="rad"),
+        "min_interval": F(5.0, min=0.0, max=1e6, help="s between two accepted closures"),
+        "extra_iterations": I(2, min=0, max=20, help="extra iSAM2 updates after a closure"),
+        "record_trajectories": B(False, help="keep the trajectory before/after each closure in meta "
+                                             "(for ATE-before/after evaluation)"),
     },
     "dropout": {
         "velocity_random_walk": F(1.0, min=1e-6, max=100.0,

@@ -152,6 +152,7 @@ class BatchBackend:
     """Offline reference: collect everything, solve once with Levenberg-Marquardt."""
 
     def __init__(self, cfg):
+        self.cfg = cfg
         self.graph = gtsam.NonlinearFactorGraph()
         self.values = gtsam.Values()
         self.gtsam_s = 0.0
@@ -182,7 +183,10 @@ class BatchBackend:
         params.setMaxIterations(100)
         params.setLinearSolverType("MULTIFRONTAL_QR")   # Cholesky meets the same weak bias directions as iSAM2
         result = gtsam.LevenbergMarquardtOptimizer(self.graph, self.values, params).optimize()
-        marg = gtsam.Marginals(self.graph, result)
+        # gtsam.Marginals factorizes with Cholesky, which refuses the weak bias directions on long runs:
+        # eliminate the graph once at the batch solution in a QR iSAM2 and read the marginals from it.
+        marg = gtsam.ISAM2(Isam2Backend._params(self.cfg))
+        marg.update(self.graph, result)
         out = [(result.atPose3(X(k)), result.atVector(V(k)), result.atConstantBias(B(k)),
                 marg.marginalCovariance(X(k)), marg.marginalCovariance(B(k))) for k in range(n)]
         self.gtsam_s += time.perf_counter() - t
@@ -419,6 +423,9 @@ def run_smoother(inputs: Recording, cfg: dict, name: str = "smoother") -> Estima
                 cov6_s = factors.scan_covariance6(res.pose, res.cov, sc["min_sigma_xy"], sc["min_sigma_yaw"])
                 graph.add(factors.scan_factor(i, k, res.pose, cov6_s))
                 scan_stats["factors"] += 1
+                if not res.degenerate and cfg["solver"]["kind"] == "batch":
+                    # batch starts from the initial values: chain the (tighter) scan increments, not dead reckoning
+                    guess = backend.pose(i).compose(factors.planar_pose3(res.pose))
                 scan_stats["degenerate"] += int(res.degenerate)
                 degeneracy.step(dlog, stamp_ns(b), res, i, k, sc["degenerate_sigma"])
                 if wheel is not None and cfg["solver"]["kind"] != "batch":

@@ -9,7 +9,15 @@
   When the wheels are missing a between factor carrying only that constraint is added;
 - while the IMU is missing: a weak velocity random walk BetweenFactorVector(V(k-1), V(k)) and the bias
   random walk BetweenFactorConstantBias, so that V and B stay determined (no "Indeterminate linear system");
-- priors on X(0), V(0), B(0).
+- priors on X(0), V(0), B(0);
+- scan-match BetweenFactorPose3(X(k-N), X(k)) from 2D ICP (graphfuse.scanmatch): (yaw, x, y) from the ICP
+  covariance (degenerate directions already inflated there), roll/pitch/z left free (sigma SCAN_FREE; the wheel factor carries
+  the planar constraint);
+- loop-closure BetweenFactorPose3(X(j), X(k)) from a verified ICP match, with a Cauchy kernel: a wrong
+  closure that slips through verification is down-weighted, and removed after the update if it still
+  disagrees (estimator.py). It carries (yaw, x, y) only. Beside it, a Gaussian "same floor" factor on
+  relative roll, pitch, z: the planar-rover constraint the wheel factor applies to consecutive keyframes,
+  applied to the revisit; it holds whether or not the scan association is right, so it is not robustified.
 Pose3 tangent order is [roll, pitch, yaw, x, y, z] (rotation first), see ../shared/notes/gtsam-4.3.md.
 """
 from __future__ import annotations
@@ -19,6 +27,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
 LOOSE = 1e3     # sigma for "not constrained" directions of a between factor
+SCAN_FREE = 1.0  # sigma of roll, pitch, z in scan-match factors (the wheel factor carries the planar constraint)
 
 
 def imu_params(imu, cfg: dict) -> gtsam.PreintegrationCombinedParams:
@@ -92,3 +101,42 @@ def imu_missing_factors(k: int, dt: float, cfg: dict) -> list:
     return [gtsam.BetweenFactorVector(V(k - 1), V(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, sv)),
             gtsam.BetweenFactorConstantBias(B(k - 1), B(k), gtsam.imuBias.ConstantBias(),
                                             gtsam.noiseModel.Diagonal.Sigmas(sb))]
+
+
+def scan_covariance6(rel: np.ndarray, cov3: np.ndarray, min_sigma_xy: float, min_sigma_yaw: float) -> np.ndarray:
+    """6x6 Pose3-tangent covariance of a planar ICP result (x, y, theta) with covariance `cov3` over those
+    parameters in the frame of the first pose: rotated into the measured pose's own frame (GTSAM's local
+    error), plus a floor, and with roll, pitch, z unconstrained (LOOSE).
+
+    The floor is added (independent noise), not a max on the diagonal: in a corridor the yaw marginal is
+    large only through its coupling with the inflated along-corridor direction, while yaw given x stays
+    tight; only an added term bounds the information in every direction (ICP's small bias accumulates
+    over chains of matches otherwise)."""
+    c, s = np.cos(rel[2]), np.sin(rel[2])
+    J = np.array([[0.0, 0.0, 1.0], [c, s, 0.0], [-s, c, 0.0]])   # (yaw, x', y') <- (dx, dy, dth)
+    P = J @ cov3 @ J.T
+    P = 0.5 * (P + P.T) + np.diag([min_sigma_yaw ** 2, min_sigma_xy ** 2, min_sigma_xy ** 2])
+    cov = np.zeros((6, 6))
+    # 1 rad / 1 m: nothing next to the planar sigmas, and a condition number batch marginals can still factor
+    cov[0, 0] = cov[1, 1] = cov[5, 5] = SCAN_FREE ** 2
+    cov[2:5, 2:5] = P
+    return cov
+
+
+def planar_pose3(rel: np.ndarray) -> gtsam.Pose3:
+    return gtsam.Pose3(gtsam.Rot3.Yaw(float(rel[2])), gtsam.Point3(float(rel[0]), float(rel[1]), 0.0))
+
+
+def scan_factor(i: int, k: int, rel: np.ndarray, cov6: np.ndarray) -> gtsam.BetweenFactorPose3:
+    return gtsam.BetweenFactorPose3(X(i), X(k), planar_pose3(rel), gtsam.noiseModel.Gaussian.Covariance(cov6))
+
+
+def closure_factor(j: int, k: int, rel: np.ndarray, cov6: np.ndarray, cauchy_k: float) -> gtsam.BetweenFactorPose3:
+    noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(cauchy_k),
+                                           gtsam.noiseModel.Gaussian.Covariance(cov6))
+    return gtsam.BetweenFactorPose3(X(j), X(k), planar_pose3(rel), noise)
+
+
+def same_floor_factor(j: int, k: int, roll_pitch_sigma: float, z_sigma: float) -> gtsam.BetweenFactorPose3:
+    sig = np.array([roll_pitch_sigma, roll_pitch_sigma, LOOSE, LOOSE, LOOSE, z_sigma])
+    return gtsam.BetweenFactorPose3(X(j), X(k), gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(sig))

@@ -29,7 +29,8 @@ def icp_params(sc: dict, **over) -> IcpParams:
 def loop_params(lc: dict, rate: float) -> LoopParams:
     return LoopParams(every=lc["every"], min_separation=int(round(lc["min_separation"] * rate)),
                       overlap_radius=lc["overlap_radius"], gate=lc["gate"], max_candidates=lc["max_candidates"],
-                      min_fitness=lc["min_fitness"], max_rmse=lc["max_rmse"], agreement_gate=lc["agreement_gate"])
+                      min_fitness=lc["min_fitness"], max_rmse=lc["max_rmse"], agreement_gate=lc["agreement_gate"],
+                      allow_degenerate=lc["allow_degenerate"])
 
 
 class KeyframeScans:
@@ -88,10 +89,11 @@ class KeyframeScans:
         self.n_matches += 1
         return res
 
-    def remember(self, k: int, pose_row: np.ndarray, pose_cov_world: np.ndarray) -> None:
-        """Keep keyframe k's planar estimate and world (x, y, yaw) covariance for the candidate gate."""
+    def remember(self, k: int, pose2: np.ndarray, pose_cov_world: np.ndarray) -> None:
+        """Keep keyframe k's planar estimate (x, y, yaw) and world-frame covariance (6x6, x y z roll pitch
+        yaw) as (x, y, yaw) for the candidate gate."""
         idx = [0, 1, 5]
-        self.pose2[k] = np.array([pose_row[0], pose_row[1], pose_row[5]])
+        self.pose2[k] = np.asarray(pose2, float)
         self.cov3[k] = np.asarray(pose_cov_world)[np.ix_(idx, idx)]
 
     def closure_search(self, k: int, lp: LoopParams):

@@ -1,0 +1,113 @@
+"""Scan-match increments of a Recording as a new topic, so that a filter can fuse the same evidence.
+
+`scan_match_topic(rec)` matches each LaserScan to the previous one (in the base frame, through the static TF)
+and returns a geometry_msgs/msg/TwistWithCovarianceStamped topic: the constant body twist that moves the
+base from scan i-1 to scan i (SE(2) logarithm / dt), with covariance J Sigma_icp J' / dt^2. Degenerate
+directions keep their inflated ICP variance, so a filter fusing the topic is not told false confidence.
+Stamped at the later scan (causal); frame_id = the base frame.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from graphfuse.errors import GraphfuseError
+from graphfuse.recording import Recording, Topic
+from graphfuse.scanmatch.icp import IcpParams, IcpResult, icp, prepare, scan_points
+
+SCAN = "sensor_msgs/msg/LaserScan"
+TWIST_COV = "geometry_msgs/msg/TwistWithCovarianceStamped"
+UNUSED_VARIANCE = 1e6     # twist rows the scan matcher does not measure (vz, wx, wy)
+
+
+def scan_topic_name(rec: Recording, want: str = "") -> str:
+    if want:
+        if want not in rec.topics:
+            raise GraphfuseError(f"scan topic '{want}' is not in the bag (topics: {', '.join(sorted(rec.topics))})")
+        return want
+    names = [t.name for t in rec.of_type(SCAN) if len(t)]
+    if not names:
+        raise GraphfuseError(f"the bag has no {SCAN} topic to match")
+    if len(names) > 1:
+        raise GraphfuseError(f"several {SCAN} topics ({', '.join(names)}): name one (smoother config "
+                             f"[scan] topic = \"...\")")
+    return names[0]
+
+
+def scan_points_of(topic: Topic, i: int, base_T_laser: np.ndarray) -> np.ndarray:
+    """Points of scan message i in the base frame."""
+    n = int(topic["n_ranges"][i])
+    return scan_points(topic["ranges"][i][:n], float(topic["angle_min"][i]), float(topic["angle_increment"][i]),
+                       float(topic["range_min"][i]), float(topic["range_max"][i]), base_T_laser)
+
+
+def se2_log(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(vx, vy, w) * dt of the constant body twist whose exponential is the increment d = (x, y, th), and the
+    Jacobian d log / d (x, y, th)."""
+    th = float(d[2])
+    h = 0.5 * th
+    f = h / np.tan(h) if abs(h) > 1e-9 else 1.0          # chord length -> arc length
+    c, s = np.cos(-h), np.sin(-h)
+    R = np.array([[c, -s], [s, c]])                      # the chord points along th / 2
+    v = f * (R @ d[:2])
+    eps = 1e-6
+    J = np.zeros((3, 3))
+    J[:2, :2] = f * R
+    dp = d.copy()
+    dp[2] += eps
+    hp = 0.5 * dp[2]
+    fp = hp / np.tan(hp) if abs(hp) > 1e-9 else 1.0
+    cp, sp = np.cos(-hp), np.sin(-hp)
+    J[:2, 2] = (fp * (np.array([[cp, -sp], [sp, cp]]) @ d[:2]) - v) / eps
+    J[2, 2] = 1.0
+    return np.array([v[0], v[1], th]), J
+
+
+def match_consecutive(rec: Recording, scan: str = "", base_frame: str = "base_link",
+                      params: IcpParams | None = None, every: int = 1):
+    """ICP of scan i (source) against scan i - every (target), in the base frame; initial guess: the previous
+    increment (constant velocity). Returns (stamps of the later scans (M,), intervals s (M,), results)."""
+    name = scan_topic_name(rec, scan)
+    topic = rec[name]
+    frames = sorted(set(topic.frame_id.tolist()))
+    T = rec.static_tf().lookup(base_frame, frames[0])     # raises naming the frames when missing
+    order = np.argsort(topic.stamp, kind="stable")[::every]
+    stamps, dts, results = [], [], []
+    guess = np.zeros(3)
+    prev = prepare(scan_points_of(topic, int(order[0]), T), params)
+    for a, b in zip(order[:-1], order[1:]):
+        pts = scan_points_of(topic, int(b), T)
+        res: IcpResult = icp(pts, prev, guess, params)
+        if np.all(np.isfinite(res.cov)):
+            guess = res.pose
+        stamps.append(int(topic.stamp[b]))
+        dts.append((int(topic.stamp[b]) - int(topic.stamp[a])) * 1e-9)
+        results.append(res)
+        prev = prepare(pts, params)
+    return np.array(stamps, np.int64), np.array(dts), results
+
+
+def scan_match_topic(rec: Recording, scan: str = "", base_frame: str = "base_link",
+                     params: IcpParams | None = None, name: str = "/scan_match/twist",
+                     min_sigma_xy: float = 1e-3, min_sigma_yaw: float = 1e-3) -> Topic:
+    """The consecutive-scan increments as a TwistWithCovarianceStamped topic (failed matches left out).
+    The same added floor as the smoother's scan factors (smoother config [scan] min_sigma_*), so that both
+    are fed the same evidence."""
+    stamps, dts, results = match_consecutive(rec, scan, base_frame, params)
+    keep, lin, ang, cov = [], [], [], []
+    for i, (res, dt) in enumerate(zip(results, dts)):
+        if dt <= 0 or not np.all(np.isfinite(res.cov)):
+            continue
+        xi, J = se2_log(res.pose)
+        C3 = J @ (res.cov + np.diag([min_sigma_xy ** 2, min_sigma_xy ** 2, min_sigma_yaw ** 2])) @ J.T / dt ** 2
+        C = np.eye(6) * UNUSED_VARIANCE
+        idx = [0, 1, 5]
+        C[np.ix_(idx, idx)] = C3
+        keep.append(i)
+        lin.append([xi[0] / dt, xi[1] / dt, 0.0])
+        ang.append([0.0, 0.0, xi[2] / dt])
+        cov.append(C)
+    m = len(keep)
+    st = stamps[keep] if m else np.zeros(0, np.int64)
+    return Topic(name, TWIST_COV, st, st.copy(), np.full(m, base_frame, dtype=f"<U{max(len(base_frame), 1)}"), {
+        "linear": np.array(lin, float).reshape(m, 3), "angular": np.array(ang, float).reshape(m, 3),
+        "twist_covariance": np.array(cov, float).reshape(m, 6, 6)})
