@@ -13,6 +13,7 @@ COMMANDS = [
     "graphfuse.commands.simulate",
     "graphfuse.commands.info",
     "graphfuse.commands.estimate",
+    "graphfuse.commands.compare",
     "graphfuse.commands.fault",
     "graphfuse.commands.check",
     "graphfuse.commands.run",

@@ -355,3 +355,31 @@ def write_report(results_dir: str | Path, output: str | Path | None = None, prog
     out = Path(output) if output else results_dir / "report.html"
     atomic_write_text(out, build_report(results_dir, progress, workers))
     return out
+
+
+def fig_end_points(logs: dict[str, EstimateLog], title: str = "") -> bytes:
+    """PNG bytes: each log's online (and smoothed) x-y trajectory, with its end point marked and labelled.
+    For recordings without ground truth (a real bag), where estimators can only be compared with each other."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.5, 5.0))
+    for i, (name, log) in enumerate(logs.items()):
+        c = COLORS[i % len(COLORS)]
+        p = log.states.pose
+        k = _thin(len(p))
+        ax.plot(p[k, 0], p[k, 1], "-", color=c, lw=1.2, label=name)
+        if log.smoothed is not None and len(log.smoothed):
+            q = log.smoothed.pose
+            ax.plot(q[_thin(len(q)), 0], q[_thin(len(q)), 1], "--", color=c, lw=1.0, label=f"{name} (smoothed)")
+        ax.plot(p[-1, 0], p[-1, 1], "o", color=c, ms=7)
+        ax.annotate(f"{name} end ({p[-1, 0]:.2f}, {p[-1, 1]:.2f})", (p[-1, 0], p[-1, 1]), fontsize=8,
+                    xytext=(5, 5), textcoords="offset points", color=c)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title or "trajectories and end points")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=80)
+    plt.close(fig)
+    return buf.getvalue()
