@@ -269,7 +269,7 @@ def test_cli_bag_without_imu_or_with_empty_topic_exits_2(tmp_path, capsys):
 def test_cli_missing_config_exits_2(tmp_path, capsys):
     bag = _small_bag(tmp_path, _sts())
     assert main(["check", str(bag), "--config", str(tmp_path / "none.yaml")]) == 2
-    assert "none.yaml: no such file" in capsys.readouterr().err
+    assert "none.yaml: no such parameter file" in capsys.readouterr().err
 
 
 # ---- the maths -----------------------------------------------------------------------------------------

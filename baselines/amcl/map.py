@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from graphfuse.config import load_yaml
 from graphfuse.errors import GraphfuseError
 from graphfuse.recording import Topic
 from graphfuse.transforms import quat_to_rpy
@@ -65,15 +66,9 @@ class OccupancyMap:
     def from_yaml(cls, path: str | Path) -> "OccupancyMap":
         """A map_server map: YAML (image, resolution, origin, negate, occupied_thresh, free_thresh[, mode])."""
         from PIL import Image
-        from ruamel.yaml import YAML
 
         p = Path(path)
-        if not p.exists():
-            raise GraphfuseError(f"{p}: no such map file")
-        try:
-            doc = YAML(typ="safe").load(p.read_text())
-        except Exception as e:
-            raise GraphfuseError(f"{p}: not valid YAML: {e}") from None
+        doc = load_yaml(p, "map file")
         if not isinstance(doc, dict):
             raise GraphfuseError(f"{p}: expected a mapping (image, resolution, origin, ...), found {type(doc).__name__}")
         for key in ("image", "resolution", "origin"):

@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
+from graphfuse.config import load_yaml
 from graphfuse.errors import GraphfuseError
 
 DIFF_MODEL = "nav2_amcl::DifferentialMotionModel"
@@ -185,13 +186,4 @@ def parse_params(doc, path: str = "<dict>") -> AmclParams:
 
 
 def load_params(path: str | Path) -> AmclParams:
-    from ruamel.yaml import YAML
-
-    p = Path(path)
-    if not p.exists():
-        raise GraphfuseError(f"{p}: no such parameter file")
-    try:
-        doc = YAML(typ="safe").load(p.read_text())
-    except Exception as e:
-        raise GraphfuseError(f"{p}: not valid YAML: {e}") from None
-    return parse_params(doc, str(p))
+    return parse_params(load_yaml(path, "parameter file"), str(path))

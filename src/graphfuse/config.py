@@ -1,4 +1,5 @@
-"""TOML configuration with validation: every error names the file, the key, what was expected and what was found.
+"""Configuration files with validation: every error names the file, the key, what was expected and what was found.
+TOML for graphfuse's own files; `load_yaml` for the ROS parameter files (robot_localization, nav2, map_server).
 
 A schema is a dict of key -> Field (or a nested dict for a table, or [dict] for an array of tables).
 `validate(doc, schema, where)` returns a plain dict with defaults filled in.
@@ -139,3 +140,19 @@ def load_toml(path: str | Path) -> dict:
         raise ConfigError(f"{p}: not valid TOML: {e}") from None
     except UnicodeDecodeError:
         raise ConfigError(f"{p}: not a text file") from None
+
+
+def load_yaml(path: str | Path, what: str = "file") -> object:
+    """A YAML document (ROS parameter or map file); a missing, binary or malformed file is one clear error."""
+    from ruamel.yaml import YAML
+    from ruamel.yaml.error import YAMLError
+
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{p}: no such {what}")
+    try:
+        return YAML(typ="safe").load(p.read_text())
+    except UnicodeDecodeError:
+        raise ConfigError(f"{p}: not a text file") from None
+    except YAMLError as e:
+        raise ConfigError(f"{p}: not valid YAML: {' '.join(str(e).split())}") from None

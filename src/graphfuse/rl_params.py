@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from graphfuse.config import load_yaml
 from graphfuse.errors import GraphfuseError
 
 STATE_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "vx", "vy", "vz", "vroll", "vpitch", "vyaw", "ax", "ay", "az")
@@ -268,20 +269,7 @@ def _flatten(params: dict, prefix: str = "") -> dict:
 
 def load_rl_params(path: str | Path) -> RlParams:
     """Read and validate a robot_localization parameter file (see the module docstring)."""
-    from ruamel.yaml import YAML
-    from ruamel.yaml.error import YAMLError
-
-    p = Path(path)
-    where = str(p)
-    if not p.is_file():
-        raise GraphfuseError(f"{where}: no such file")
-    try:
-        doc = YAML(typ="safe").load(p.read_text())
-    except UnicodeDecodeError:
-        raise GraphfuseError(f"{where}: not a text file") from None
-    except YAMLError as e:
-        raise GraphfuseError(f"{where}: not valid YAML: {' '.join(str(e).split())}") from None
-    return parse_rl_params(doc, where)
+    return parse_rl_params(load_yaml(path, "parameter file"), str(path))
 
 
 def parse_rl_params(doc, where: str = "<parameters>") -> RlParams:
