@@ -83,7 +83,7 @@ def test_report_is_self_contained_with_every_plot(report):
     for title in ("trajectories", "errors", "NEES and NIS", "innovations", "gyro bias"):
         assert text.count(f'{title}"') == 2, title
     assert "<table>" in text and text.count("<tr>") == 3      # header + 2 rows
-    assert "dropout windows (s from bag start): 12.0–22.0" in text
+    assert "dropout windows / kidnaps (s from bag start): 12.0–22.0" in text
 
 
 def test_every_image_renders_in_chromium(report, chromium, tmp_path):

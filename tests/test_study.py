@@ -267,3 +267,21 @@ def test_fault_effects_show_in_the_summary(baseline_rerun):
         sm, ekf = now[("nominal", "smoother")], now[("nominal", "ekf")]
         assert abs(sm["gyro_bias_error_z"]) < 3 * sm["gyro_bias_sigma_z"]
         assert abs(sm["heading_final_rad"]) < 0.25 * abs(ekf["heading_final_rad"])
+
+
+def test_kidnapped_study_amcl_relocalises_and_dead_reckoning_cannot(tmp_path):
+    """The kidnapped study: recovery is measured from the kidnap instant (truth metadata). The particle filter
+    re-localises against the map within 20 s; the EKF and the smoother have no global sensor and never do."""
+    st = study.load_study(ROOT / "scenarios" / "study_kidnapped.toml")
+    plan = study.plan_study(st, tmp_path)
+    plan = dataclasses.replace(plan, jobs=[j for j in plan.jobs if j.estimator in ("amcl", "ekf+bias", "smoother")])
+    study.write_plan(plan)
+    res = study.run_plan(plan, workers=2)
+    assert not res.failed, res.failed
+    rows = {r["estimator"]: r for r in summary.build_summary(plan.results_dir)["rows"]}
+    assert set(rows) == {"amcl", "ekf+bias", "smoother"}
+    assert rows["amcl"]["recovered"] and rows["amcl"]["recovery_position_s"] < 20.0
+    for name in ("ekf+bias", "smoother"):
+        assert not rows[name]["recovered"] and rows[name]["recovery_position_s"] is None, rows[name]
+    m = json.loads((plan.results_dir / rows["amcl"]["dir"] / "metrics.json").read_text())
+    assert m["fault_windows_s"] == [[40.0, 40.0]]          # the kidnap instant, from the scenario

@@ -87,7 +87,10 @@ class JobData:
 
 def _shade(ax, windows) -> None:
     for a, b in windows:
-        ax.axvspan(a, b, color="0.6", alpha=0.25, lw=0)
+        if b > a:
+            ax.axvspan(a, b, color="0.6", alpha=0.25, lw=0)
+        else:                                   # an instant (a kidnap)
+            ax.axvline(a, color="0.4", lw=1.2, ls="--")
 
 
 # --------------------------------------------------------------------------------------------- figures
@@ -255,6 +258,38 @@ th{background:#eee}img{max-width:100%;display:block;margin:0.5em 0}h3{margin-top
 .na{color:#999}"""
 
 
+def fig_particle_cloud(jobs: list[JobData]) -> str | None:
+    """Particle-cloud snapshots of a particle filter (log.meta["particle_cloud"]) over the true path: before,
+    at and after each event window, and the last one, so re-localisation (or its absence) is visible."""
+    pf_jobs = [j for j in jobs if (j.log.meta.get("particle_cloud") or {}).get("t")]
+    if not pf_jobs:
+        return None
+    plt = _plt()
+    j = pf_jobs[0]
+    cloud = j.log.meta["particle_cloud"]
+    t = j.ts(cloud["t"])
+    marks = [t[0]]
+    for a, b in j.windows:
+        marks += [a - 1.0, b + 1.0, b + 5.0, b + 10.0]
+    marks.append(t[-1])
+    picks = sorted({int(np.argmin(np.abs(t - m))) for m in marks})
+    fig, ax = plt.subplots(figsize=(6.5, 5.0))
+    s = j.series
+    ax.plot(s["truth.pose"][:, 0], s["truth.pose"][:, 1], "k-", lw=1.5, alpha=0.4, label="truth")
+    cmap = plt.get_cmap("viridis")
+    for n, i in enumerate(picks):
+        poses = np.asarray(cloud["poses"][i], float).reshape(-1, 3)
+        ax.scatter(poses[:, 0], poses[:, 1], s=4, color=cmap(n / max(len(picks) - 1, 1)),
+                   label=f"t = {t[i]:.1f} s ({cloud['n'][i]} particles)")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, markerscale=3)
+    ax.set_title(f"{j.row['estimator']}: particle cloud snapshots")
+    return _png(fig)
+
+
 def _table_html(summary: dict) -> str:
     head, body = table_rows(summary)
     out = ["<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head) + "</tr>"]
@@ -283,8 +318,8 @@ def _section(results_dir: str, scen: str, fault: str, seed, rows: list[dict], ca
     parts.append(f"<p>{html.escape(case.get('description', ''))}"
                  + (f" <code>{html.escape(inject)}</code>" if inject else "") + "</p>")
     if jobs and jobs[0].windows:
-        parts.append("<p class='note'>dropout windows (s from bag start): " + ", ".join(
-            f"{a:.1f}–{b:.1f}" for a, b in jobs[0].windows) + "</p>")
+        parts.append("<p class='note'>dropout windows / kidnaps (s from bag start): " + ", ".join(
+            f"{a:.1f}–{b:.1f}" if b > a else f"{a:.1f}" for a, b in jobs[0].windows) + "</p>")
     for r in rows:
         if r.get("status") != "ok":
             parts.append(f"<p class='na'>{html.escape(r['estimator'])}: {html.escape(str(r.get('status')))} "
@@ -303,6 +338,9 @@ def _section(results_dir: str, scen: str, fault: str, seed, rows: list[dict], ca
     bias = fig_bias(jobs)
     if bias:
         parts.append("<h3>Gyro bias</h3>" + _img(bias, f"{title} gyro bias"))
+    cloud = fig_particle_cloud(jobs)
+    if cloud:
+        parts.append("<h3>Particle cloud</h3>" + _img(cloud, f"{title} particle cloud"))
     return "\n".join(parts)
 
 
@@ -323,7 +361,7 @@ def build_report(results_dir: str | Path, progress=None, workers: int = 1) -> st
     for n in summary.get("notes") or []:
         parts.append(f"<p class='note'>note: {html.escape(n)}</p>")
     parts += ["<h2>Summary</h2>", "<p class='note'>Online estimates. NEES on (x, y, yaw), honest ≈ 3; "
-              "bands are per-sample two-sided 95 % chi-square bands. Grey spans on time plots: dropout windows.</p>",
+              "bands are per-sample two-sided 95 % chi-square bands. Grey spans on time plots: dropout windows; grey lines: kidnaps.</p>",
               _table_html(summary)]
     groups: dict[tuple, list[dict]] = {}
     for r in summary["rows"]:

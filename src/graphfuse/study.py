@@ -472,10 +472,13 @@ def make_bag(bag: BagJob) -> str:
     return bag.bag_path
 
 
-def dropout_windows(faults: list, start_ns: int) -> list[tuple[int, int]]:
-    """Input-dropout windows [t0, t1] (ns) from the applied faults (their times are seconds from the bag start)."""
-    return [(start_ns + int(round(f["start"] * NS)), start_ns + int(round(f["end"] * NS)))
-            for f in faults if f.get("kind") == "dropout"]
+def event_windows(faults: list, kidnaps: list, start_ns: int) -> list[tuple[int, int]]:
+    """Windows [t0, t1] (ns) after which recovery is measured: input dropouts from the applied faults, and the
+    instants of kidnaps (truth metadata, for evaluation only). Their times are seconds from the bag start."""
+    out = [(start_ns + int(round(f["start"] * NS)), start_ns + int(round(f["end"] * NS)))
+           for f in faults if f.get("kind") == "dropout"]
+    out += [(start_ns + int(round(k["time"] * NS)),) * 2 for k in kidnaps]
+    return sorted(out)
 
 
 def _check_summary(report) -> dict:
@@ -517,7 +520,7 @@ def run_job(job: Job) -> dict:
             log = est.run(inputs.copy(), cfg)     # a copy: the evaluation sees the inputs as recorded
             runtime = time.perf_counter() - t0
         applied = faulted.metadata.get("faults") or []
-        windows = dropout_windows(applied, start_ns)
+        windows = event_windows(applied, truth.metadata.get("kidnap") or [], start_ns)
         opts = EvaluationOptions(**dict(job.evaluation), dropouts=windows)
         m = evaluate(log, truth, opts, inputs)
         record = {"status": "ok", "job": info, "start_ns": int(start_ns), "end_ns": int(rec.end_ns),
