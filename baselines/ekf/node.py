@@ -30,7 +30,7 @@ from graphfuse.estimate_log import (ERROR, OK, WARN, DiagnosticRecorder, Estimat
 from graphfuse.io.messages import IMU, ODOM, POSE_COV, TWIST_COV
 from graphfuse.recording import Recording, Topic
 from graphfuse.rl_params import KIND_VARIABLES, STATE_NAMES, RlParams, SensorParams
-from graphfuse.transforms import TfTree, matrix_to_rpy, rpy_to_matrix
+from graphfuse.transforms import TfTree, matrix_to_rpy, quat_to_matrix, rpy_to_matrix
 
 KIND_TYPES = {"odom": ODOM, "imu": IMU, "pose": POSE_COV, "twist": TWIST_COV}
 TWO_D_ROWS = (2, 3, 4, 8, 9, 10, 14)      # z roll pitch vz vroll vpitch az: forced to 0 in two_d_mode
@@ -81,22 +81,6 @@ class Part:
 
 # ------------------------------------------------------------------------------------------------------------
 # Vectorised geometry
-def _quat_matrices(q: np.ndarray) -> np.ndarray:
-    """(M,4) [x y z w] -> (M,3,3); callers have already rejected zero-norm quaternions."""
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    x, y, z, w = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], 1)
-
-
-def _rpy(Rm: np.ndarray) -> np.ndarray:
-    """(M,3,3) -> (M,3) roll pitch yaw."""
-    return np.stack([np.arctan2(Rm[:, 2, 1], Rm[:, 2, 2]), np.arcsin(np.clip(-Rm[:, 2, 0], -1, 1)),
-                     np.arctan2(Rm[:, 1, 0], Rm[:, 0, 0])], -1)
-
-
 def _block_rotate(C: np.ndarray, Rm: np.ndarray) -> np.ndarray:
     """C' = B C B' with B = blockdiag(R, R) for (M,6,6) covariances; R (3,3) or (M,3,3)."""
     m = C.shape[0]
@@ -213,7 +197,7 @@ class RosFilter:
         ok = ok & qok
         q = np.where(ok[:, None], quat, [0.0, 0.0, 0.0, 1.0])
         T = np.zeros((m, 4, 4))
-        T[:, :3, :3] = _quat_matrices(q)
+        T[:, :3, :3] = quat_to_matrix(q)
         T[:, :3, 3] = np.where(np.isfinite(position), position, 0.0)
         T[:, 3, 3] = 1.0
         T_world_frame = self._per_row(topic.frame_id, self._tf(tree, p.world_frame, topic.frame_id,
@@ -280,7 +264,7 @@ class RosFilter:
                 a, b, dt = a[good], b[good], dt[good]
                 D = np.linalg.inv(T[a]) @ T[b]
                 zb[b, :3] = D[:, :3, 3] / dt[:, None]
-                zb[b, 3:] = _rpy(D[:, :3, :3]) / dt[:, None]
+                zb[b, 3:] = matrix_to_rpy(D[:, :3, :3]) / dt[:, None]
                 Cb[b] = _block_rotate(C[a] + C[b], np.swapaxes(T[a][:, :3, :3], 1, 2)) / (dt * dt)[:, None, None]
                 dok[b] = True
             cfg = SensorParams(s.name, "odom", s.topic, tuple([False] * 6 + list(s.config[0:6]) + [False] * 3))
@@ -292,7 +276,7 @@ class RosFilter:
             if first.size:
                 T = np.linalg.inv(T[first[0]]) @ T
                 C = _block_rotate(C, np.broadcast_to(T[first[0]][:3, :3].T, (len(topic), 3, 3)))
-        zb = np.concatenate([T[:, :3, 3], _rpy(T[:, :3, :3])], 1)
+        zb = np.concatenate([T[:, :3, 3], matrix_to_rpy(T[:, :3, :3])], 1)
         self._make_part(s, topic, "pose", tuple(range(0, 6)), zb, C, ok.copy(), s.pose_rejection_threshold, "pose")
 
     def _imu_parts(self, s: SensorParams, topic: Topic, tree: TfTree, ok: np.ndarray) -> None:
@@ -307,13 +291,13 @@ class RosFilter:
         R_world_imu = np.tile(np.eye(3), (m, 1, 1))
         use = has_ori & qok
         if use.any():
-            R_world_imu[use] = _quat_matrices(d["orientation"][use])
+            R_world_imu[use] = quat_to_matrix(d["orientation"][use])
         if any(s.config[3:6]):
             ook = ok & has_ori
             self._bad(topic, f"{s.name}_pose", ook & ~qok, "invalid (all-zero or non-finite) orientation quaternion")
             ook &= qok
             Rwb = R_world_imu @ np.swapaxes(Rb, 1, 2)              # R_world_base = R_world_imu R_imu_base
-            zb = np.concatenate([np.zeros((m, 3)), _rpy(Rwb)], 1)
+            zb = np.concatenate([np.zeros((m, 3)), matrix_to_rpy(Rwb)], 1)
             Cb = np.zeros((m, 6, 6))
             Cb[:, 3:, 3:] = Rb @ d["orientation_covariance"] @ np.swapaxes(Rb, 1, 2)
             self._make_part(s, topic, "pose", tuple(range(0, 6)), zb, Cb, ook, s.pose_rejection_threshold, "pose")

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from graphfuse.atomic import atomic_write_text
+from graphfuse.metrics import chi2_band
 from graphfuse.summary import build_summary, table_rows
 
 NS = 1_000_000_000
@@ -45,11 +46,6 @@ def _png(fig) -> str:
 
 def _layout(fig) -> None:
     fig.subplots_adjust(left=0.06, right=0.99, bottom=0.08, top=0.94, wspace=0.18, hspace=0.45)
-
-
-def _chi2_band(dof: int, confidence: float = 0.95) -> tuple[float, float]:
-    from graphfuse.metrics import chi2_band
-    return chi2_band(int(dof), 1, confidence)
 
 
 class JobData:
@@ -147,7 +143,7 @@ def fig_errors(jobs: list[JobData]) -> str:
 def fig_consistency(jobs: list[JobData], confidence: float = 0.95) -> str:
     plt = _plt()
     fig, axes = plt.subplots(len(jobs), 2, figsize=(12, 2.4 * len(jobs) + 0.6), squeeze=False, sharex=True)
-    lo3, hi3 = _chi2_band(3, confidence)
+    lo3, hi3 = chi2_band(3, 1, confidence)
     for r, j in enumerate(jobs):
         s, ax = j.series, axes[r, 0]
         if "online.nees" in s:
@@ -170,7 +166,7 @@ def fig_consistency(jobs: list[JobData], confidence: float = 0.95) -> str:
                 col = COLORS[(c + 3) % len(COLORS)]
                 ax.semilogy(t[k], np.clip(v[k], 1e-4, None), ".", ms=1.5, color=col, label=f"{sensor} NIS")
                 for d in np.unique(dim):
-                    lo, hi = _chi2_band(int(d), confidence)
+                    lo, hi = chi2_band(int(d), 1, confidence)
                     ax.axhline(lo, color=col, lw=0.8, ls="--")
                     ax.axhline(hi, color=col, lw=0.8, ls="--", label=f"{confidence:.0%} χ²({int(d)}) band")
         _shade(ax, j.windows)

@@ -229,7 +229,7 @@ class StateCollector:
             return StateTable.empty()
         T = np.stack(self.T)
         R = T[:, :3, :3]
-        rpy = np.stack([matrix_to_rpy(r) for r in R])
+        rpy = matrix_to_rpy(R)
         twist = np.concatenate([np.einsum("nji,nj->ni", R, np.stack(self.v)), np.stack(self.w)], axis=1)
         return StateTable(np.array(self.t, np.int64), np.concatenate([T[:, :3, 3], rpy], axis=1),
                           body_to_world_pose_covariance(R, rpy, np.stack(self.cx)), twist,
