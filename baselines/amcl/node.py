@@ -29,7 +29,7 @@ from graphfuse.estimate_log import (OK, WARN, DiagnosticRecorder, EstimateLog, I
                                     StateRecorder)
 from graphfuse.io.messages import ODOM, POSE_COV, SCAN
 from graphfuse.recording import Recording, Topic
-from graphfuse.transforms import TfTree, make_transform, matrix_to_rpy, quat_to_rpy, rpy_to_matrix
+from graphfuse.transforms import TfTree, matrix_to_rpy, quat_to_rpy
 
 UNOBSERVED_VAR = 1e6
 NS = 1_000_000_000

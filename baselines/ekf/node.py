@@ -149,7 +149,6 @@ class RosFilter:
             return                                   # nothing configured from this part
         rows = np.array(sorted(set(cfg_rows) | set(forced)))
         local = np.array([block_rows.index(r) for r in rows])
-        m = len(topic)
         z = zb[:, local].copy()
         R = Cb[:, local][:, :, local].copy()
         name = f"{s.name}_{suffix}"

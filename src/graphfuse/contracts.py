@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from graphfuse.plain import to_plain
 from graphfuse.recording import TRUTH_PREFIX, Recording, Topic
 from graphfuse.transforms import TfTree, make_transform, quat_to_matrix, quat_to_rpy, wrap_angle
 
@@ -72,7 +73,7 @@ class CheckReport:
     topics: dict[str, dict] = field(default_factory=dict)     # per-topic statistics (count, rate, jitter, ...)
 
     def add(self, level: str, topic: str, code: str, message: str, **values) -> Finding:
-        f = Finding(level, topic, code, message, _jsonable(values))
+        f = Finding(level, topic, code, message, to_plain(values))
         self.findings.append(f)
         return f
 
@@ -96,23 +97,6 @@ class CheckReport:
     def to_dict(self) -> dict:
         return {"source": self.source, "topics": self.topics, "findings": [asdict(f) for f in self.findings],
                 "summary": {lvl: sum(f.level == lvl for f in self.findings) for lvl in LEVELS}}
-
-
-def _jsonable(v):
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _jsonable(v.tolist())
-    if isinstance(v, (np.integer,)):
-        return int(v)
-    if isinstance(v, (float, np.floating)):
-        v = float(v)
-        return v if math.isfinite(v) else str(v)      # JSON has no NaN/inf
-    if isinstance(v, (np.bool_,)):
-        return bool(v)
-    return v
 
 
 # ---------------------------------------------------------------------------------------------------------

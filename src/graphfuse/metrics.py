@@ -23,13 +23,14 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field, fields, is_dataclass
+from dataclasses import dataclass, field, fields
 from typing import Sequence
 
 import numpy as np
 from scipy.stats import chi2
 
 from graphfuse.estimate_log import EstimateLog, InnovationTable, StateTable
+from graphfuse.plain import to_plain
 from graphfuse.recording import Recording, Topic
 from graphfuse.transforms import quat_to_rpy, rpy_to_matrix, wrap_angle
 
@@ -39,32 +40,12 @@ SIGMA_MASS = {k: math.erf(k / math.sqrt(2.0)) for k in (1, 2, 3)}   # 0.6827, 0.
 
 
 # --------------------------------------------------------------------------------------------- plain data
-def _plain(v, series: bool):
-    """Recursively turn results into JSON-ready data; NaN/inf become None."""
-    if is_dataclass(v) and not isinstance(v, type):
-        return v.to_dict(series=series)
-    if isinstance(v, dict):
-        return {str(k): _plain(x, series) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_plain(x, series) for x in v]
-    if isinstance(v, np.ndarray):
-        return _plain(v.tolist(), series)
-    if isinstance(v, (bool, np.bool_)):
-        return bool(v)
-    if isinstance(v, (int, np.integer)):
-        return int(v)
-    if isinstance(v, (float, np.floating)):
-        v = float(v)
-        return v if math.isfinite(v) else None
-    return v
-
-
 class _Record:
     """to_dict(): every field as plain data; fields marked metadata={'series': True} (time series, can be
     long) only with series=True."""
 
     def to_dict(self, series: bool = False) -> dict:
-        return {f.name: _plain(getattr(self, f.name), series) for f in fields(self)
+        return {f.name: to_plain(getattr(self, f.name), series) for f in fields(self)
                 if series or not f.metadata.get("series")}
 
 
@@ -74,7 +55,7 @@ def _series():
 
 def to_json(record, series: bool = False, indent: int | None = 2) -> str:
     """JSON text of a result (NaN -> null); strict JSON (allow_nan=False)."""
-    data = record.to_dict(series=series) if hasattr(record, "to_dict") else _plain(record, series)
+    data = record.to_dict(series=series) if hasattr(record, "to_dict") else to_plain(record, series)
     return json.dumps(data, indent=indent, sort_keys=True, allow_nan=False)
 
 

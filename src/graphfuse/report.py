@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from graphfuse.atomic import atomic_write_text
+from graphfuse.estimate_log import EstimateLog
 from graphfuse.metrics import chi2_band
 from graphfuse.summary import build_summary, table_rows
 

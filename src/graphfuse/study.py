@@ -46,7 +46,6 @@ import importlib
 import importlib.util
 import io
 import json
-import math
 import multiprocessing
 import os
 import shutil
@@ -63,6 +62,7 @@ from graphfuse import registry
 from graphfuse.atomic import atomic_path, atomic_write_text
 from graphfuse.config import B, ConfigError, F, I, L, S, load_toml, validate
 from graphfuse.errors import GraphfuseError
+from graphfuse.plain import to_plain
 
 PACKAGE_DIR = Path(__file__).resolve().parent
 REPO_ROOT = PACKAGE_DIR.parents[1]
@@ -542,7 +542,7 @@ def run_job(job: Job) -> dict:
             log.save(d / "log.npz")
             write_states_tum(d / "trajectory.tum", log.states)
             np.savez_compressed(d / "series.npz", **series)
-        (d / "metrics.json").write_text(json.dumps(_json_safe(record), indent=1, sort_keys=True, allow_nan=False))
+        (d / "metrics.json").write_text(json.dumps(to_plain(record), indent=1, sort_keys=True, allow_nan=False))
     return {"label": job.label, "status": record["status"], "error": record.get("error", "")}
 
 
@@ -578,22 +578,6 @@ def _series_arrays(m, truth, opts) -> dict:
             out[f"truth.{name}.t"] = getattr(tr, name + "_t")
             out[f"truth.{name}"] = getattr(tr, name)
     return out
-
-
-def _json_safe(v):
-    if isinstance(v, dict):
-        return {str(k): _json_safe(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_json_safe(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _json_safe(v.tolist())
-    if isinstance(v, (np.bool_, bool)):
-        return bool(v)
-    if isinstance(v, np.integer):
-        return int(v)
-    if isinstance(v, (float, np.floating)):
-        return float(v) if math.isfinite(v) else None
-    return v
 
 
 # --------------------------------------------------------------------------------------------- executors
@@ -759,4 +743,4 @@ def write_plan(plan: Plan) -> None:
             "not_applicable": [list(p) for p in plan.not_applicable],
             "jobs": [{"scenario": j.scenario, "seed": j.seed, "fault": j.fault, "estimator": j.estimator,
                       "dir": os.path.relpath(j.out_dir, plan.results_dir), "key": j.key} for j in plan.jobs]}
-    atomic_write_text(plan.results_dir / "study.json", json.dumps(_json_safe(data), indent=1, sort_keys=True))
+    atomic_write_text(plan.results_dir / "study.json", json.dumps(to_plain(data), indent=1, sort_keys=True))
