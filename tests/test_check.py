@@ -373,7 +373,10 @@ def test_tiny_synthetic_recordings_never_crash(n, nan_at, seed):
         "orientation": rng.normal(size=(n, 4)), "pose_covariance": np.zeros((n, 6, 6)),
         "linear": rng.normal(size=(n, 3)), "angular": rng.normal(size=(n, 3)), "twist_covariance": np.zeros((n, 6, 6))})
     report = check_recording(Recording({"/imu": imu, "/odom": odom}))
-    json.dumps(report.to_dict())
+    json.dumps(report.to_dict(), allow_nan=False)          # strict JSON, whatever the input
+    assert report.exit_code() in (0, 2)
+    if n == 0:
+        assert report.exit_code() == 2                      # empty topics are errors, named
 
 
 def test_wheel_slip_burst_is_seen_against_the_imu():

@@ -41,6 +41,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from graphfuse.transforms import wrap_angle
+
 N_BASE = 15
 N_BIAS = 3
 ANGLE_STATES = (3, 4, 5)
@@ -48,9 +50,7 @@ TWO_PI = 2.0 * math.pi
 PI = math.pi
 
 
-def wrap(a):
-    """Wrap to [-pi, pi) (scalar or array)."""
-    return (a + math.pi) % TWO_PI - math.pi
+wrap = wrap_angle          # [-pi, pi), scalar or array
 
 
 @dataclass(slots=True)

@@ -6,6 +6,7 @@ the child frame into the parent frame: p_parent = T_parent_child @ p_child.
 """
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -13,10 +14,12 @@ import numpy as np
 
 from graphfuse.errors import GraphfuseError
 
+TWO_PI = 2.0 * math.pi
+
 
 def wrap_angle(a):
-    """Wrap angles to [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
+    """Wrap angles to [-pi, pi); floats stay floats (no numpy call: it sits on filters' hot paths)."""
+    return (a + math.pi) % TWO_PI - math.pi
 
 
 def rpy_to_matrix(roll, pitch, yaw) -> np.ndarray:
