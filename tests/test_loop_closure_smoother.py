@@ -9,14 +9,20 @@ import pytest
 from graphfuse import registry
 from graphfuse.metrics import evaluate_states, truth_from_recording
 from graphfuse.scanmatch.evaluation import closure_ate
+from graphfuse.smoother import RoverSmoother
+from graphfuse.smoother.scan import InjectedClosures
 
 
 def run(name, rec, injected=None, **options):
     est = registry.get(name)
     cfg = est.load_config(None, **options)
-    if injected is not None:
-        cfg["_injected_closures"] = injected
-    return registry.run_estimator(name, rec, cfg)
+    if injected is None:
+        return registry.run_estimator(name, rec, cfg)
+    # wrong closures enter through a factor source, on the inputs only (truth split off as the registry does)
+    inputs, _ = rec.split_truth()
+    smoother = RoverSmoother(inputs, cfg, name)
+    smoother.post.append(InjectedClosures(injected, smoother.loop))
+    return smoother.run()
 
 
 @pytest.fixture(scope="module")

@@ -139,10 +139,76 @@ def test_runs_on_the_real_test2_bag(test2_bag, shared_data):
     assert np.all(np.isfinite(log.states.pose)) and np.all(np.isfinite(log.smoothed.pose))
     assert np.all(np.linalg.eigvalsh(log.states.pose_cov[1:, :3, :3]) > 0)
     assert not any(lvl >= 2 for lvl in log.diagnostics.level)
-    # The EKF with the peer's own parameters ends near (1.02, 3.43); the smoother, with wheel twist and gyro
-    # only (no IMU orientation), is reported next to it in the report, not asserted equal.
-    ekf = registry.get("ekf")
-    ekf_log = registry.run_estimator("ekf", rec, ekf.load_config(
-        str(shared_data / "robot_localization" / "test_ekf_localization_node_bag2.yaml")))
-    assert np.linalg.norm(ekf_log.states.pose[-1, :2] - [1.0206, 3.4292]) < 0.1383
-    assert np.linalg.norm(log.states.pose[-1, :2]) < duration * 1.0     # no runaway: within 1 m/s of travel
+    assert np.linalg.norm(log.states.pose[-1, :3] - PEER_TARGET) < PEER_TOLERANCE   # defaults: orientation fused
+
+
+PEER_TARGET, PEER_TOLERANCE = np.array([1.0206, 3.4292, 0.7419]), 0.1383
+
+
+def _deviation_from_peer(states, peer) -> float:
+    """Largest 3D distance from robot_localization's own trajectory, the estimate interpolated at its stamps."""
+    t, tp = states.t / 1e9, peer.t / 1e9
+    m = (tp >= t[0]) & (tp <= t[-1])
+    est = np.stack([np.interp(tp[m], t, states.pose[:, i]) for i in range(3)], axis=1)
+    return float(np.max(np.linalg.norm(est - peer.position[m], axis=1)))
+
+
+@pytest.mark.parametrize("name", ["smoother", "smoother-fixed-lag", "smoother-batch"])
+def test_peer_yaml_on_test2_ends_within_the_peer_tolerance(test2_bag, shared_data, name):
+    """The same measurements the EKF takes from robot_localization's own YAML (IMU roll/pitch/yaw, gyro,
+    accelerometer; wheel vx vy vz vyaw): the last position is within the peer's 4-sigma tolerance of its target,
+    and the whole trajectory stays near the real robot_localization's (measured: 0.06 m online, 0.09 m smoothed
+    for iSAM2; the EKF's is 0.014 m)."""
+    from graphfuse.io.tum import read_tum
+    rl = shared_data / "robot_localization"
+    rec = read_bag(test2_bag)
+    log = registry.run_estimator(name, rec, registry.get(name).load_config(str(rl / "test_ekf_localization_node_bag2.yaml")))
+    assert log.meta["resets"] == 0 and log.meta["orientation_factors"] > 500
+    end = log.states.pose[-1, :3]
+    assert np.linalg.norm(end - PEER_TARGET) < PEER_TOLERANCE, end
+    peer = read_tum(rl / "test2_robot_localization_noetic.tum")
+    assert _deviation_from_peer(log.states, peer) < 0.15
+    assert _deviation_from_peer(log.smoothed, peer) < 0.15
+    # the IMU driver's covariances (sigma 0.005 m/s^2) are far below what the data show: said, and not believed
+    msgs = [m for lvl, m in zip(log.diagnostics.level, log.diagnostics.message) if lvl == 1]
+    assert any("linear acceleration covariance in the messages" in m for m in msgs)
+
+
+def test_impossible_gyro_burst_ends_finite_with_a_failure_diagnostic(sts):
+    """A 1000 rad/s gyro burst: the step gate keeps it out of the graph (ERROR 'step'); with the gate off the
+    graph takes it in, a failure test trips and the smoother resets from the last good keyframe. Either way
+    the run ends finite and near the nominal answer."""
+    bad = sts.copy()
+    imu = bad["/imu/data"]
+    t = (imu.stamp - imu.stamp[0]) / 1e9
+    burst = (t > 12.0) & (t < 12.05)                       # during the first straight
+    imu.data["angular_velocity"] = imu["angular_velocity"].copy()
+    imu.data["angular_velocity"][burst] = [0.0, 0.0, 1000.0]
+    nominal = run("smoother", sts).states.pose[-1, :2]
+    gated = run("smoother", bad)
+    errs = [m for lvl, m in zip(gated.diagnostics.level, gated.diagnostics.message) if lvl == 2]
+    assert any("failure test 'step'" in m for m in errs), errs
+    assert gated.meta["imu_steps_rejected"] >= 1
+    assert np.all(np.isfinite(gated.states.pose)) and np.all(np.isfinite(gated.smoothed.pose))
+    assert np.linalg.norm(gated.states.pose[-1, :2] - nominal) < 0.5
+    ungated = run("smoother", bad, **{"failure.step_gate": 0.0})
+    assert ungated.meta["resets"] >= 1, ungated.meta["failures"]
+    errs = [m for lvl, m in zip(ungated.diagnostics.level, ungated.diagnostics.message) if lvl == 2]
+    assert any("failure test" in m and "reset 1" in m for m in errs), errs
+    assert np.all(np.isfinite(ungated.states.pose)) and np.all(np.isfinite(ungated.smoothed.pose))
+    assert np.linalg.norm(ungated.states.pose[-1, :2] - nominal) < 2.0
+
+
+def test_wrong_imu_mount_is_reset_not_silent(sts):
+    """An IMU mount rotated 90 degrees about x that the static TF does not say: gravity appears horizontal. The
+    accelerometer-bias or speed test trips (ERROR, reset counted); nothing non-finite is logged."""
+    bad = sts.copy()
+    imu = bad["/imu/data"]
+    for key in ("angular_velocity", "linear_acceleration"):     # rotate the readings by 90 deg about x
+        v = imu[key].copy()
+        imu.data[key] = np.stack([v[:, 0], -v[:, 2], v[:, 1]], axis=1)
+    log = run("smoother", bad)
+    assert log.meta["resets"] >= 1 or log.meta["imu_steps_rejected"] >= 1
+    errs = [m for lvl, m in zip(log.diagnostics.level, log.diagnostics.message) if lvl == 2]
+    assert any("failure test" in m for m in errs)
+    assert np.all(np.isfinite(log.states.pose)) and np.all(np.isfinite(log.smoothed.pose))

@@ -4,11 +4,11 @@ Registry entries: `smoother` (iSAM2), `smoother-fixed-lag` (IncrementalFixedLagS
 (Levenberg-Marquardt over the whole graph, the offline reference). The estimator name picks the solver.
 `smoother-scan`: iSAM2 with scan-match factors and loop closures (graphfuse.scanmatch).
 """
-from graphfuse.smoother.estimator import SmootherEstimator, run_smoother
+from graphfuse.smoother.estimator import RoverSmoother, SmootherEstimator, run_smoother
 
 SMOOTHER = SmootherEstimator("smoother", "isam2")
 FIXED_LAG = SmootherEstimator("smoother-fixed-lag", "fixed_lag")
 BATCH = SmootherEstimator("smoother-batch", "batch")
 SCAN = SmootherEstimator("smoother-scan", "isam2", {"scan.enabled": True, "loop_closure.enabled": True})
 
-__all__ = ["SMOOTHER", "FIXED_LAG", "BATCH", "SCAN", "run_smoother"]
+__all__ = ["SMOOTHER", "FIXED_LAG", "BATCH", "SCAN", "RoverSmoother", "run_smoother"]

@@ -1,12 +1,18 @@
 """Smoother configuration (TOML), validated like the scenarios: errors name the file, key, expected, found.
 
-Every key has a default, so the smoother runs on any bag without a config file.
+Every key has a default, so the smoother runs on any bag without a config file. Which measurements are fused
+can come from robot_localization's parameter YAML instead (`[sensors] robot_localization = "ekf.yaml"`, or the
+YAML given directly as the config): see selection.py.
 """
 from __future__ import annotations
 
 from graphfuse.config import B, F, I, S, V, load_toml, validate
 
 SCHEMA = {
+    "sensors": {
+        "robot_localization": S("", help="robot_localization parameter YAML (relative to this file) that selects "
+                                         "the measurements, as the EKF reads it; empty: the defaults below"),
+    },
     "topics": {
         "odom": S("", help="nav_msgs/Odometry topic; empty: detect the one non-truth Odometry topic"),
         "imu": S("", help="sensor_msgs/Imu topic; empty: detect the one Imu topic"),
@@ -30,9 +36,20 @@ SCHEMA = {
         "accel_bias_random_walk": F(1e-3, min=1e-9, max=10.0, help="m/s^3/sqrt(Hz)"),
         "integration_sigma": F(1e-4, min=0.0, max=1.0),
         "gravity": F(9.81, min=0.0, max=30.0),
+        "noise_from_data": B(True, help="use the spread measured in the data when it is over twice the message's "
+                                        "sigma (vibration the driver does not report)"),
+        "noise_window": F(0.1, min=0.01, max=10.0, help="s: window of that spread estimate"),
         "initial_gyro_bias_sigma": F(0.02, min=1e-6, max=10.0),
         "initial_accel_bias_sigma": F(0.1, min=1e-6, max=100.0),
         "timeout": F(0.1, min=0.001, max=100.0, help="seconds without IMU samples before an interval counts as a dropout"),
+        "orientation": S("auto", choices=("auto", "none", "roll_pitch", "full"),
+                         help="IMU orientation factors without a YAML; auto: roll, pitch, yaw when the messages "
+                              "carry an orientation (REP-145 orientation_covariance[0] != -1)"),
+        "orientation_min_sigma": F(0.001, min=1e-6, max=10.0, help="rad: floor on the message's roll/pitch sigma "
+                                                                      "(far above gtsam's 1e-8 hard-constraint limit)"),
+        "yaw_min_sigma": F(0.002, min=1e-6, max=10.0, help="rad: floor on the message's yaw sigma"),
+        "yaw_robust_k": F(1.345, min=0.01, max=100.0, help="Huber width of the yaw factor, sigmas "
+                                                            "(magnetometer disturbances)"),
     },
     "wheel": {
         "robust": S("none", choices=("none", "huber", "cauchy")),
@@ -43,9 +60,36 @@ SCHEMA = {
         "min_sigma_yaw": F(1e-5, min=1e-9, max=1.0),
         "timeout": F(0.2, min=0.001, max=100.0, help="seconds between messages beyond which twist is not integrated"),
     },
-    "planar": {
-        "roll_pitch_sigma": F(0.002, min=1e-9, max=10.0, help="rad per keyframe step"),
-        "z_sigma": F(0.002, min=1e-9, max=10.0, help="m per keyframe step"),
+    "ground": {
+        "two_d_mode": B(False, help="planar world (robot_localization's two_d_mode; the YAML's value wins): "
+                                    "roll, pitch and relative z held near zero"),
+        "roll_pitch_sigma": F(0.002, min=1e-9, max=10.0, help="two_d_mode: relative roll/pitch, rad per keyframe"),
+        "level_sigma": F(0.01, min=1e-9, max=10.0, help="two_d_mode: absolute roll/pitch, rad"),
+        "tilt_random_walk": F(0.05, min=1e-9, max=10.0, help="3D ground: relative roll/pitch, rad/sqrt(s)"),
+        "vertical_sigma": F(0.002, min=1e-9, max=10.0, help="body-frame vertical motion per keyframe, m (a ground "
+                                                            "rover does not move along its own z), unless the "
+                                                            "odometry's vz is fused"),
+    },
+    "standstill": {
+        "enabled": B(True, help="zero-velocity factor while the wheels and the IMU agree the rover stands"),
+        "max_speed": F(0.01, min=0.0, max=10.0, help="m/s: wheel speed below which the rover may stand"),
+        "max_yaw_rate": F(0.01, min=0.0, max=10.0, help="rad/s"),
+        "max_gyro_std": F(0.05, min=0.0, max=10.0, help="rad/s: gyro spread within a keyframe interval"),
+        "max_accel_std": F(0.5, min=0.0, max=100.0, help="m/s^2: accelerometer spread within the interval"),
+        "velocity_sigma": F(0.005, min=1e-6, max=10.0, help="m/s of the zero-velocity factor"),
+    },
+    "failure": {
+        "max_speed": F(10.0, min=0.01, max=1e4, help="m/s: a faster estimate is a failure"),
+        "max_accel_bias": F(1.0, min=1e-6, max=100.0, help="m/s^2, norm (LIO-SAM resets above 1.0)"),
+        "max_gyro_bias": F(0.5, min=1e-6, max=100.0, help="rad/s, norm"),
+        "step_gate": F(1e-9, min=0.0, max=0.5, help="tail probability of the chi-square gate on the wheel-vs-IMU "
+                                                    "step; an IMU interval beyond it (and beyond the physical "
+                                                    "bounds below) is rejected; 0: off"),
+        "step_max_yaw_rate": F(3.0, min=0.0, max=1e4, help="rad/s: wheel-vs-IMU yaw disagreement that is impossible"),
+        "step_max_speed": F(3.0, min=0.0, max=1e4, help="m/s: wheel-vs-IMU position disagreement per second"),
+        "reset_position_sigma": F(0.5, min=1e-6, max=1e3, help="m: prior after a reset"),
+        "reset_rotation_sigma": F(0.1, min=1e-6, max=10.0, help="rad"),
+        "reset_velocity_sigma": F(1.0, min=1e-6, max=100.0, help="m/s"),
     },
     "prior": {
         "position_sigma": F(1e-4, min=1e-9, max=1e3),

@@ -4,12 +4,17 @@
   IMU mount from the static TF as body_P_sensor;
 - a wheel BetweenFactorPose3(X(k-1), X(k)) from the integrated wheel twist; its (yaw, x, y) covariance is
   propagated from the message covariances;
-- the planar-motion constraint of a ground rover, carried by the same between factor: between consecutive
-  keyframes relative roll, pitch and z are zero to within `planar.roll_pitch_sigma` / `planar.z_sigma`.
-  When the wheels are missing a between factor carrying only that constraint is added;
+- a wheel BetweenFactorPose3(X(k-1), X(k)) from the odometry's own pose increment, when the selection fuses
+  the odometry pose (x, y, yaw);
+- the ground constraint of a rover, its own between factor: relative roll/pitch near zero (tight with
+  `two_d_mode`, a random walk on 3D ground so ramps are allowed) and no motion along the body z; with
+  `two_d_mode` also an absolute level (attitude) factor;
+- IMU orientation: AttitudeFactorPose3 (roll, pitch) and a Huber-robust PoseRotationPrior3D on yaw, or a
+  rotation between factor when the orientation is fused differentially;
+- a zero-velocity PriorFactorVector(V(k), 0) while the rover stands;
 - while the IMU is missing: a weak velocity random walk BetweenFactorVector(V(k-1), V(k)) and the bias
   random walk BetweenFactorConstantBias, so that V and B stay determined (no "Indeterminate linear system");
-- priors on X(0), V(0), B(0);
+- priors on X(k0), V(k0), B(k0) at the start of a segment (keyframe 0, or after a failure reset);
 - scan-match BetweenFactorPose3(X(k-N), X(k)) from 2D ICP (graphfuse.scanmatch): (yaw, x, y) from the ICP
   covariance (degenerate directions already inflated there), roll/pitch/z left free (sigma SCAN_FREE; the wheel factor carries
   the planar constraint);
@@ -42,52 +47,88 @@ def imu_params(imu, cfg: dict) -> gtsam.PreintegrationCombinedParams:
     return p
 
 
-def priors(cfg: dict, v0_world: np.ndarray) -> gtsam.NonlinearFactorGraph:
-    pr, ic = cfg["prior"], cfg["imu"]
+def priors(k: int, pose: gtsam.Pose3, v_world: np.ndarray, bias, rot_sigmas, pos_sigma: float, vel_sigma: float,
+           bias_sigmas: np.ndarray) -> gtsam.NonlinearFactorGraph:
+    """Priors on X(k), V(k), B(k): the start of a segment (keyframe 0, or the keyframe after a reset)."""
     g = gtsam.NonlinearFactorGraph()
-    rp, yaw, pos = pr["roll_pitch_sigma"], pr["yaw_sigma"], pr["position_sigma"]
-    g.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(),
-                                 gtsam.noiseModel.Diagonal.Sigmas(np.array([rp, rp, yaw, pos, pos, pos]))))
-    g.add(gtsam.PriorFactorVector(V(0), v0_world, gtsam.noiseModel.Isotropic.Sigma(3, pr["velocity_sigma"])))
-    g.add(gtsam.PriorFactorConstantBias(B(0), gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Diagonal.Sigmas(
-        np.array([ic["initial_accel_bias_sigma"]] * 3 + [ic["initial_gyro_bias_sigma"]] * 3))))
+    g.add(gtsam.PriorFactorPose3(X(k), pose, gtsam.noiseModel.Diagonal.Sigmas(
+        np.array([*rot_sigmas, pos_sigma, pos_sigma, pos_sigma]))))
+    g.add(gtsam.PriorFactorVector(V(k), np.asarray(v_world, float), gtsam.noiseModel.Isotropic.Sigma(3, vel_sigma)))
+    g.add(gtsam.PriorFactorConstantBias(B(k), bias, gtsam.noiseModel.Diagonal.Sigmas(np.asarray(bias_sigmas, float))))
     return g
 
 
-def wheel_covariance6(delta: np.ndarray, P: np.ndarray, cfg: dict) -> np.ndarray:
-    """6x6 covariance in Pose3 tangent order of the wheel between factor (planar terms included).
+def wheel_covariance6(delta: np.ndarray, P: np.ndarray, cfg: dict, fused=("x", "y", "yaw"),
+                      z_var: float | None = None) -> np.ndarray:
+    """6x6 covariance in Pose3 tangent order of the wheel between factor.
 
     P is over (dx, dy, dth) in the frame of X(k-1); Pose3's local translation error lives in the frame of
-    the measured relative pose, so the xy block is rotated by -dth."""
-    w, pl = cfg["wheel"], cfg["planar"]
+    the measured relative pose, so the xy block is rotated by -dth. Components the selection does not fuse
+    (e.g. yaw on a skid-steer robot) and roll/pitch get LOOSE; z is LOOSE unless `z_var` (vz fused) is given."""
+    w = cfg["wheel"]
     c, s = np.cos(delta[2]), np.sin(delta[2])
     J = np.array([[0.0, 0.0, 1.0], [c, s, 0.0], [-s, c, 0.0]])   # (yaw, x', y') <- (dx, dy, dth)
     Pyxy = J @ P @ J.T
     Pyxy[0, 0] = max(Pyxy[0, 0], w["min_sigma_yaw"] ** 2)
     Pyxy[1, 1] = max(Pyxy[1, 1], w["min_sigma_xy"] ** 2)
     Pyxy[2, 2] = max(Pyxy[2, 2], w["min_sigma_xy"] ** 2)
+    for i, name in enumerate(("yaw", "x", "y")):
+        if name not in fused:                   # not measured: no information, and no correlation with the rest
+            Pyxy[i, :] = Pyxy[:, i] = 0.0
+            Pyxy[i, i] = LOOSE ** 2
     cov = np.zeros((6, 6))
-    cov[0, 0] = cov[1, 1] = pl["roll_pitch_sigma"] ** 2
-    cov[5, 5] = pl["z_sigma"] ** 2
+    cov[0, 0] = cov[1, 1] = LOOSE ** 2
+    cov[5, 5] = LOOSE ** 2 if z_var is None else max(z_var, w["min_sigma_xy"] ** 2)
     cov[2:5, 2:5] = Pyxy
     return cov
 
 
-def wheel_factor(k: int, delta: np.ndarray, cov6: np.ndarray, cfg: dict) -> gtsam.BetweenFactorPose3:
+def wheel_factor(k: int, delta: np.ndarray, dz: float, cov6: np.ndarray, cfg: dict) -> gtsam.BetweenFactorPose3:
     noise = gtsam.noiseModel.Gaussian.Covariance(cov6)
     w = cfg["wheel"]
     if w["robust"] == "huber":
         noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(w["robust_k"]), noise)
     elif w["robust"] == "cauchy":
         noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(w["robust_k"]), noise)
-    measured = gtsam.Pose3(gtsam.Rot3.Yaw(float(delta[2])), gtsam.Point3(float(delta[0]), float(delta[1]), 0.0))
+    measured = gtsam.Pose3(gtsam.Rot3.Yaw(float(delta[2])), gtsam.Point3(float(delta[0]), float(delta[1]), float(dz)))
     return gtsam.BetweenFactorPose3(X(k - 1), X(k), measured, noise)
 
 
-def planar_only_factor(k: int, cfg: dict) -> gtsam.BetweenFactorPose3:
-    pl = cfg["planar"]
-    sig = np.array([pl["roll_pitch_sigma"], pl["roll_pitch_sigma"], LOOSE, LOOSE, LOOSE, pl["z_sigma"]])
+def ground_factor(k: int, roll_pitch_sigma: float, z_sigma: float | None) -> gtsam.BetweenFactorPose3:
+    """The ground rover's body-frame constraint between consecutive keyframes: relative roll and pitch near zero
+    (tight on a planar world, a random walk on 3D ground) and no motion along its own z (unless None)."""
+    z = LOOSE if z_sigma is None else z_sigma
+    sig = np.array([roll_pitch_sigma, roll_pitch_sigma, LOOSE, LOOSE, LOOSE, z])
     return gtsam.BetweenFactorPose3(X(k - 1), X(k), gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(sig))
+
+
+UP = gtsam.Unit3(np.array([0.0, 0.0, 1.0]))
+
+
+def attitude_factor(k: int, R_world_base: np.ndarray, sigma: float):
+    """Roll and pitch: the world's up direction seen in the body, R^T e_z (gtsam AttitudeFactor: zero error
+    when R^T nRef = bMeasured). Yaw is untouched."""
+    up_body = np.asarray(R_world_base).T @ np.array([0.0, 0.0, 1.0])
+    return gtsam.AttitudeFactorPose3(X(k), UP, gtsam.noiseModel.Isotropic.Sigma(2, sigma), gtsam.Unit3(up_body))
+
+
+def yaw_factor(k: int, R_world_base: np.ndarray, sigma: float, huber_k: float):
+    """Yaw: a rotation prior whose error (body frame, Logmap(R_m^T R)) is weighted on its z component only,
+    behind a Huber kernel (a magnetometer near steel gives outliers)."""
+    base = gtsam.noiseModel.Diagonal.Sigmas(np.array([LOOSE, LOOSE, sigma]))
+    noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_k), base)
+    return gtsam.PoseRotationPrior3D(X(k), gtsam.Rot3(np.asarray(R_world_base)), noise)
+
+
+def rotation_between_factor(k: int, R_rel: np.ndarray, sigmas: np.ndarray) -> gtsam.BetweenFactorPose3:
+    """Differential orientation: the relative rotation of consecutive keyframes, translation free."""
+    sig = np.array([*sigmas, LOOSE, LOOSE, LOOSE])
+    return gtsam.BetweenFactorPose3(X(k - 1), X(k), gtsam.Pose3(gtsam.Rot3(np.asarray(R_rel)), np.zeros(3)),
+                                    gtsam.noiseModel.Diagonal.Sigmas(sig))
+
+
+def zero_velocity_factor(k: int, sigma: float) -> gtsam.PriorFactorVector:
+    return gtsam.PriorFactorVector(V(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, sigma))
 
 
 def imu_factor(k: int, pim) -> gtsam.CombinedImuFactor:

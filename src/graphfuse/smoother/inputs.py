@@ -3,9 +3,13 @@
 REP-145 handling of IMU data (documented, never integrated as if it were correct):
 - covariance -1 or all zero on angular velocity / linear acceleration: the noise density from the config
   (or its default) is used, with a diagnostic;
+- a message covariance far below the spread the data show within short windows (drivers report the chip's
+  datasheet noise, not the vehicle's vibration): the measured spread is used, with a warning;
 - gravity already removed (stationary-ish mean |a| < 2 m/s^2): the accelerometer is not trusted: its noise
   density is inflated to 1e3 so the preintegration carries only the gyro, with a warning;
-- orientation only (angular_velocity_covariance[0] = -1, gyro all zero): the IMU is not used at all.
+- orientation only (angular_velocity_covariance[0] = -1, gyro all zero): the IMU is not used at all;
+- orientation: kept per message when provided (orientation_covariance[0] != -1 and a unit quaternion); a
+  message whose quaternion is all zero or not unit (drivers send that without orientation) has none.
 Messages with NaN/inf are dropped (counted in a diagnostic); stamps going backwards are put in stamp order
 with a diagnostic (the data are used as stamped, never re-timed).
 """
@@ -22,11 +26,14 @@ from graphfuse.recording import TRUTH_PREFIX, Recording
 from graphfuse.transforms import TfTree
 
 ODOM, IMU = "nav_msgs/msg/Odometry", "sensor_msgs/msg/Imu"
+NOISE_RATIO = 2.0     # a measured spread this many times the message's sigma replaces it
 OUTPUT_TOPICS = ("/odometry/filtered",)
 
 
-def detect_topics(rec: Recording, odom: str, imu: str) -> tuple[str | None, str | None, list[str]]:
-    """Pick the odometry and IMU topics (configured, or the only candidate). Returns (odom, imu, notes)."""
+def detect_topics(rec: Recording, odom: str, imu: str, use_odom: bool = True,
+                  use_imu: bool = True) -> tuple[str | None, str | None, list[str]]:
+    """Pick the odometry and IMU topics (configured, or the only candidate; none when the selection does not
+    use that sensor). Returns (odom, imu, notes)."""
     notes = []
 
     def pick(kind, want, label):
@@ -46,8 +53,8 @@ def detect_topics(rec: Recording, odom: str, imu: str) -> tuple[str | None, str 
         raise GraphfuseError(f"several {kind} topics ({', '.join(cands)}): name one in the smoother config "
                              f"([topics] {label} = \"...\")")
 
-    o = pick(ODOM, odom, "odom")
-    i = pick(IMU, imu, "imu")
+    o = pick(ODOM, odom, "odom") if use_odom else None
+    i = pick(IMU, imu, "imu") if use_imu else None
     if o is None and i is None:
         raise GraphfuseError("the bag has neither a nav_msgs/Odometry nor a sensor_msgs/Imu topic to fuse")
     return o, i, notes
@@ -74,6 +81,15 @@ class WheelStream:
     cov: np.ndarray        # (N, 3, 3)
     frame: str
     child: str
+    vz: np.ndarray | None = None       # (N,) vertical body velocity and its variance
+    vz_var: np.ndarray | None = None
+    pose: np.ndarray | None = None     # (N, 3) x y yaw in the odometry frame
+    pose_cov: np.ndarray | None = None  # (N, 3, 3) over x y yaw
+
+
+def _yaw_of(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = q.T
+    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 @dataclass
@@ -85,6 +101,9 @@ class ImuStream:
     acc_density: float
     frame: str
     body_T_imu: np.ndarray  # 4x4, base frame <- IMU frame
+    orientation: np.ndarray | None = None   # (N, 4) x y z w of the IMU frame in its world; None: not provided
+    orientation_ok: np.ndarray | None = None  # (N,) this message carries a usable orientation
+    orientation_var: np.ndarray | None = None  # (N, 3) roll pitch yaw variances from the message
 
 
 def wheel_stream(rec: Recording, name: str, cfg: dict, t0: int, diag: list) -> WheelStream:
@@ -104,9 +123,17 @@ def wheel_stream(rec: Recording, name: str, cfg: dict, t0: int, diag: list) -> W
     stamp = topic.stamp[ok]
     order = _stamp_order(stamp, name, diag)
     children = set(topic["child_frame_id"][ok].tolist())
+    tc = topic["twist_covariance"][ok][order]
+    vz, vz_var = topic["linear"][ok][order, 2], tc[:, 2, 2] * cfg["covariance_scale"]
+    pose = np.concatenate([topic["position"][ok][order, :2], _yaw_of(topic["orientation"][ok][order])[:, None]],
+                          axis=1)
+    pose_cov = topic["pose_covariance"][ok][order][:, [0, 1, 5]][:, :, [0, 1, 5]] * cfg["covariance_scale"]
+    good = np.isfinite(pose).all(axis=1) & np.isfinite(pose_cov).all(axis=(1, 2))
     return WheelStream((stamp[order] - t0) * 1e-9, twist[ok][order], cov[ok][order],
                        str(topic.frame_id[0]) if len(topic) else "odom",
-                       sorted(children)[0] if children else "base_link")
+                       sorted(children)[0] if children else "base_link",
+                       np.where(np.isfinite(vz), vz, 0.0), np.where(np.isfinite(vz_var) & (vz_var > 0), vz_var, np.nan),
+                       np.where(good[:, None], pose, np.nan), pose_cov)
 
 
 def imu_stream(rec: Recording, name: str, cfg: dict, base_frame: str, tf: TfTree, t0: int,
@@ -133,7 +160,7 @@ def imu_stream(rec: Recording, name: str, cfg: dict, base_frame: str, tf: TfTree
     t = (stamp[order] - t0) * 1e-9
     rate = 1.0 / np.median(np.diff(t)) if t.size > 1 else 100.0
 
-    def density(configured, cov, default, label):
+    def density(configured, cov, default, label, values):
         if configured > 0:
             return configured
         var = np.median(np.diagonal(cov, axis1=1, axis2=2), axis=0)
@@ -141,10 +168,19 @@ def imu_stream(rec: Recording, name: str, cfg: dict, base_frame: str, tf: TfTree
             diag.append((int(topic.stamp[0]), WARN, name, f"{label} covariance missing or zero (REP-145): "
                          f"using noise density {default}"))
             return default
-        return float(np.sqrt(np.max(var) / rate))       # per-sample variance = density^2 * rate
+        claimed = float(np.sqrt(np.max(var)))           # per-sample sigma; variance = density^2 * rate
+        spread = measured_spread(t, values, cfg["noise_window"]) if cfg["noise_from_data"] else 0.0
+        if spread > NOISE_RATIO * claimed:
+            diag.append((int(topic.stamp[0]), WARN, name,
+                         f"{label} covariance in the messages (sigma {claimed:.3g} per sample) is below the spread "
+                         f"measured within {cfg['noise_window']:g} s windows (sigma {spread:.3g}: noise and "
+                         f"vibration): the measured spread is used"))
+            claimed = spread
+        return claimed / float(np.sqrt(rate))
 
-    gd = density(cfg["gyro_noise_density"], gcov, cfg["gyro_noise_density_default"], "angular velocity")
-    ad = density(cfg["accel_noise_density"], acov, cfg["accel_noise_density_default"], "linear acceleration")
+    gd = density(cfg["gyro_noise_density"], gcov, cfg["gyro_noise_density_default"], "angular velocity", gyro[ok][order])
+    ad = density(cfg["accel_noise_density"], acov, cfg["accel_noise_density_default"], "linear acceleration",
+                 acc[ok][order])
     a = acc[ok][order]
     g_norm = float(np.linalg.norm(np.mean(a[: max(1, int(rate))], axis=0)))
     if g_norm < 2.0:
@@ -152,14 +188,49 @@ def imu_stream(rec: Recording, name: str, cfg: dict, base_frame: str, tf: TfTree
                      f"accelerometer mean |a| = {g_norm:.2f} m/s^2 at the start: gravity seems removed "
                      f"(REP-145 wants it included); accelerometer not trusted, gyro only"))
         ad = 1e3
-    return ImuStream(t, gyro[ok][order], a, gd, ad, frame, body_T_imu)
+    q = topic["orientation"][ok][order]
+    ocov = topic["orientation_covariance"][ok][order]
+    norm = np.linalg.norm(q, axis=1)
+    q_ok = (ocov[:, 0, 0] != -1) & np.isfinite(q).all(axis=1) & (np.abs(norm - 1.0) < 1e-2)
+    q_ok &= np.isfinite(ocov).all(axis=(1, 2))
+    ori = ori_ok = ori_var = None
+    if q_ok.any():
+        ori = q / np.where(norm > 0, norm, 1.0)[:, None]
+        ori_ok = q_ok
+        d = np.diagonal(ocov, axis1=1, axis2=2)
+        ori_var = np.where(np.isfinite(d), d, 0.0)
+        n_bad = int((~q_ok).sum())
+        if n_bad:
+            diag.append((int(topic.stamp[0]), WARN, name, f"{n_bad} of {q_ok.size} messages carry no usable "
+                         f"orientation (covariance -1, zero or non-unit quaternion): no orientation factor there"))
+    return ImuStream(t, gyro[ok][order], a, gd, ad, frame, body_T_imu, ori, ori_ok, ori_var)
 
 
-def integrate_twist(w: WheelStream, a: float, b: float, timeout: float):
+def measured_spread(t: np.ndarray, values: np.ndarray, window: float) -> float:
+    """Per-sample noise as the data show it: the median, over windows of `window` seconds, of the samples'
+    standard deviation about the window's mean (largest axis). Motion within a short window is nearly
+    linear, so what remains is sensor noise plus vibration, which a vehicle's IMU driver rarely reports."""
+    if t.size < 8:
+        return 0.0
+    idx = np.floor((t - t[0]) / window).astype(np.int64)
+    starts = np.flatnonzero(np.diff(idx, prepend=-1))
+    counts = np.diff(np.append(starts, t.size))
+    keep = counts >= 4
+    if not keep.any():
+        return 0.0
+    sums = np.add.reduceat(values, starts, axis=0)
+    sq = np.add.reduceat(values * values, starts, axis=0)
+    n = counts[:, None].astype(float)
+    var = np.maximum(sq - sums * sums / n, 0.0) / np.maximum(n - 1.0, 1.0)
+    return float(np.max(np.sqrt(np.median(var[keep], axis=0))))
+
+
+def integrate_twist(w: WheelStream, a: float, b: float, timeout: float, yaw_rate: float | None = None):
     """Relative SE(2) motion of the base over (a, b] from piecewise-constant twists (message j holds over
     (t_{j-1}, t_j]), with its covariance propagated from the message covariances:
         x_{n+1} = x_n + R(th_m) u_xy,  th_{n+1} = th_n + u_th,  u = twist * dt,  th_m = th_n + u_th / 2
         P <- A P A' + B (Sigma_twist dt^2) B'
+    `yaw_rate` replaces the wheels' wz (when their yaw rate is not fused: skid steer), e.g. by the IMU's.
     Returns (delta (dx, dy, dth), P 3x3, covered seconds)."""
     t = w.t
     lo = np.searchsorted(t, a, side="right")
@@ -174,6 +245,8 @@ def integrate_twist(w: WheelStream, a: float, b: float, timeout: float):
         if dt <= 0:
             continue
         vx, vy, wz = w.twist[j]
+        if yaw_rate is not None:
+            wz = yaw_rate
         ux, uy, ut = vx * dt, vy * dt, wz * dt
         thm = th + 0.5 * ut
         c, s = math.cos(thm), math.sin(thm)
@@ -203,3 +276,49 @@ def imu_samples(imu: ImuStream, a: float, b: float, timeout: float):
             out.append((imu.gyro[i], imu.acc[i], dt))
             covered += dt
     return out, covered
+
+
+def twist_samples(w: WheelStream, a: float, b: float) -> np.ndarray:
+    """Indices of the wheel messages whose twist holds over part of (a, b] (message j holds over (t_{j-1}, t_j])."""
+    lo = int(np.searchsorted(w.t, a, side="right"))
+    hi = min(int(np.searchsorted(w.t, b, side="left")) + 1, w.t.size)
+    return np.arange(lo, hi)
+
+
+def vertical_travel(w: WheelStream, a: float, b: float, timeout: float) -> tuple[float, float, float]:
+    """Body-frame vertical travel over (a, b] from vz (piecewise constant like the twist): (dz, var, covered s)."""
+    dz = var = covered = 0.0
+    for j in twist_samples(w, a, b):
+        if j < 1 or w.t[j] - w.t[j - 1] > timeout or not np.isfinite(w.vz_var[j]):
+            continue
+        dt = min(w.t[j], b) - max(w.t[j - 1], a)
+        if dt > 0:
+            dz += w.vz[j] * dt
+            var += w.vz_var[j] * dt * dt
+            covered += dt
+    return dz, var, covered
+
+
+def pose_increment(w: WheelStream, a: float, b: float, timeout: float):
+    """The odometry's own pose increment over [a, b] (poses interpolated at a and b), in the frame of the pose at
+    a, and its covariance: the growth of the message pose covariance when it grows (a driver that accumulates
+    it), else None. Returns (delta, P or None) or None when a or b is not bracketed within `timeout`."""
+    def at(ts):
+        i = int(np.searchsorted(w.t, ts, side="right"))
+        if i < 1 or i >= w.t.size or w.t[i] - w.t[i - 1] > timeout:
+            return None
+        f = (ts - w.t[i - 1]) / (w.t[i] - w.t[i - 1])
+        p0, p1 = w.pose[i - 1], w.pose[i]
+        yaw = p0[2] + f * math.remainder(p1[2] - p0[2], 2 * math.pi)
+        return np.array([p0[0] + f * (p1[0] - p0[0]), p0[1] + f * (p1[1] - p0[1]), yaw]), w.pose_cov[i]
+    pa, pb = at(a), at(b)
+    if pa is None or pb is None or not (np.isfinite(pa[0]).all() and np.isfinite(pb[0]).all()):
+        return None
+    (xa, ca), (xb, cb) = pa, pb
+    c, s = math.cos(xa[2]), math.sin(xa[2])
+    Ra = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    d = Ra @ (xb - xa)
+    d[2] = math.remainder(xb[2] - xa[2], 2 * math.pi)
+    growth = Ra @ (cb - ca) @ Ra.T
+    P = 0.5 * (growth + growth.T) if np.all(np.diag(growth) > 0) else None
+    return d, P

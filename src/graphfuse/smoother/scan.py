@@ -2,14 +2,19 @@
 
 The ICP maths, its covariance and degeneracy test, and the candidate/verification rules are plain functions
 in graphfuse.scanmatch; this module only ties them to keyframes (which scan belongs to which keyframe, the
-planar estimate and world-frame covariance remembered per keyframe). The factors themselves are built in
-estimator.py, in plain sight.
+planar estimate and world-frame covariance remembered per keyframe), and holds the two laser factor sources:
+`ScanMatch` (consecutive ICP between keyframes) and `LoopClosure` (after each update: candidates, verification,
+insertion, post-update check and removal). `InjectedClosures` adds given closures without verification (tests:
+what a wrong closure that slipped through does). The factors themselves are built in factors.py.
 """
 from __future__ import annotations
 
 import time
 
+import gtsam
 import numpy as np
+from gtsam.symbol_shorthand import X
+from scipy.stats import chi2
 
 from graphfuse.errors import GraphfuseError
 from graphfuse.estimate_log import OK, WARN
@@ -17,7 +22,11 @@ from graphfuse.recording import Recording
 from graphfuse.scanmatch.icp import IcpParams, IcpResult, between, icp, prepare
 from graphfuse.scanmatch.loop import LoopParams, candidates, relative_prediction, verify
 from graphfuse.scanmatch.topic import scan_points_of, scan_topic_name
-from graphfuse.transforms import TfTree
+from graphfuse.smoother import factors
+from graphfuse.smoother.inputs import integrate_twist
+from graphfuse.transforms import TfTree, wrap_angle
+
+INJECTED_COV3 = np.diag([0.01, 0.01, 0.005]) ** 2   # a confident-looking closure, for injected (test) ones
 
 
 def icp_params(sc: dict, **over) -> IcpParams:
@@ -89,6 +98,12 @@ class KeyframeScans:
         self.n_matches += 1
         return res
 
+    def forget_before(self, k0: int) -> None:
+        """A new segment (after a reset) starts at k0: older keyframes are not in the graph any more."""
+        for d in (self.points, self._targets, self.pose2, self.cov3):
+            for j in [j for j in d if j < k0]:
+                del d[j]
+
     def remember(self, k: int, pose2: np.ndarray, pose_cov_world: np.ndarray) -> None:
         """Keep keyframe k's planar estimate (x, y, yaw) and world-frame covariance (6x6, x y z roll pitch
         yaw) as (x, y, yaw) for the candidate gate."""
@@ -125,19 +140,141 @@ class DegeneracyReport:
         self.run = 0
         self.total = 0
 
-    def step(self, dlog, t_ns: int, res: IcpResult, i: int, k: int, sigma: float) -> None:
+    def step(self, s, res: IcpResult, i: int, k: int, sigma: float) -> None:
         if res.degenerate:
             self.total += 1
             if self.run == 0:
-                dlog.add(t_ns, WARN, self.source,
+                s.diagnostics.append((s.b, WARN, self.source,
                          f"degenerate scan match X({i})->X({k}): {res.describe_degeneracy()} unobservable "
                          f"(Hessian eigenvalue ratio {res.eigenvalues[0] / res.eigenvalues[-1]:.1e}); "
-                         f"covariance inflated to sigma {sigma:g} along it")
+                         f"covariance inflated to sigma {sigma:g} along it"))
             self.run += 1
         elif self.run:
-            dlog.add(t_ns, OK, self.source, f"scan matching well conditioned again at X({k}) after "
-                                            f"{self.run} degenerate matches")
+            s.diagnostics.append((s.b, OK, self.source, f"scan matching well conditioned again at X({k}) after "
+                                                        f"{self.run} degenerate matches"))
             self.run = 0
+
+
+class ScanMatch:
+    """Scan-match BetweenFactorPose3(X(k-N), X(k)) from 2D ICP every N keyframes, started from the step's guess.
+    Innovation: the ICP increment minus the wheel increment over the same interval, S = both covariances."""
+
+    def __init__(self, scans: KeyframeScans, cfg: dict, wheel, smoother):
+        self.scans, self.cfg, self.sc, self.wheel, self.sm = scans, cfg, cfg["scan"], wheel, smoother
+        self.degeneracy = DegeneracyReport(scans.name)
+        self.stats = {"factors": 0, "failed": 0, "degenerate": 0}
+
+    def step(self, s) -> None:
+        sc, scans, k, n = self.sc, self.scans, s.k, self.sc["every"]
+        if not (scans.attach(k, s.b) and k % n == 0 and (k - n) in scans.points):
+            return
+        i = k - n
+        res = scans.match(i, k, between(scans.pose2[i], planar(s.guess())))
+        if not (np.all(np.isfinite(res.cov)) and res.fitness >= sc["min_fitness"]):
+            self.stats["failed"] += 1
+            if self.stats["failed"] in (1, 10, 100, 1000):
+                s.diagnostics.append((s.b, WARN, scans.name, f"scan match X({i})->X({k}) not used (fitness "
+                                      f"{res.fitness:.2f}, {res.n_inliers} inliers); {self.stats['failed']} so far"))
+            return
+        cov6 = factors.scan_covariance6(res.pose, res.cov, sc["min_sigma_xy"], sc["min_sigma_yaw"])
+        s.graph.add(factors.scan_factor(i, k, res.pose, cov6))
+        self.stats["factors"] += 1
+        if not self.sm.backend.online and not res.degenerate:
+            # batch starts from the initial values: chain the (tighter) scan increments, not dead reckoning
+            s.pose_guess = self.sm.backend.pose(i).compose(factors.planar_pose3(res.pose))
+        self.stats["degenerate"] += int(res.degenerate)
+        self.degeneracy.step(s, res, i, k, sc["degenerate_sigma"])
+        if self.wheel is not None and self.sm.backend.online:
+            wd, wP, wcov = integrate_twist(self.wheel, s.b - n * s.dt, s.b, self.cfg["wheel"]["timeout"])
+            if wcov >= 0.9 * n * s.dt:
+                e = res.pose - wd
+                e[2] = wrap_angle(e[2])
+                S = res.cov + wP + np.diag([sc["min_sigma_xy"] ** 2] * 2 + [sc["min_sigma_yaw"] ** 2])
+                s.innovations.append((scans.name, ("x", "y", "yaw"), e, S, True))
+
+
+class LoopClosure:
+    """After each update, every `every` keyframes: past keyframes inside a Mahalanobis gate of the current
+    estimate, verified by ICP, become a Cauchy-robust BetweenFactorPose3(X(j), X(k)) (yaw, x, y) plus a
+    Gaussian same-floor factor (relative roll, pitch, z); after the update a closure whose residual still fails
+    a chi-square test is removed (the backend must be able to remove factors)."""
+
+    def __init__(self, scans: KeyframeScans, cfg: dict, smoother):
+        self.scans, self.lc, self.sm = scans, cfg["loop_closure"], smoother
+        self.lp = loop_params(self.lc, cfg["keyframes"]["rate"])
+        self.min_gap = int(round(self.lc["min_interval"] * cfg["keyframes"]["rate"]))
+        self.last_k = -10 ** 9
+        self.closures: list[dict] = []
+
+    def after_update(self, k: int, t_kf: float) -> None:
+        scans = self.scans
+        if not (k in scans.points and k % self.lp.every == 0 and k - self.last_k >= self.min_gap):
+            return
+        for j, res, ok, why, _m2, _pred in scans.closure_search(k, self.lp):
+            if ok:
+                if self.add(j, k, t_kf, res.pose, res.cov, "verified", why):
+                    self.last_k = k
+            else:
+                self.sm.diagnose(t_kf, OK, scans.name, f"loop closure candidate X({j})-X({k}) rejected: {why}")
+                self.closures.append({"t": self.sm.stamp_ns(t_kf), "j": j, "k": k, "kind": "verified",
+                                      "accepted": False, "removed": False, "reason": why})
+
+    def add(self, j, k, t_kf, rel, cov3, kind, why) -> bool:
+        """One loop closure: inserted and refined; then the scan part is checked against its own covariance and
+        removed if it still disagrees (a wrong closure the kernel only down-weighted)."""
+        sm, lc, backend = self.sm, self.lc, self.sm.backend
+        t_up = time.perf_counter()
+        before = sm.planar_trajectory(k + 1) if lc["record_trajectories"] else None
+        cov6 = factors.scan_covariance6(rel, cov3, lc["min_sigma_xy"], lc["min_sigma_yaw"])
+        f = factors.closure_factor(j, k, rel, cov6, lc["cauchy_k"])
+        g = gtsam.NonlinearFactorGraph()
+        g.add(f)
+        g.add(factors.same_floor_factor(j, k, lc["same_floor_roll_pitch_sigma"], lc["same_floor_z_sigma"]))
+        idx = backend.update(g, gtsam.Values(), {})[:1]     # only the scan part can be a wrong association
+        backend.refine(lc["extra_iterations"])
+        probe = gtsam.Values()
+        probe.insert(X(j), backend.pose(j))
+        probe.insert(X(k), backend.pose(k))
+        e = np.asarray(f.unwhitenedError(probe))[[2, 3, 4]]
+        c2 = float(e @ np.linalg.solve(cov6[2:5, 2:5], e))
+        gate = chi2.ppf(lc["post_gate"], 3)
+        removed = c2 > gate
+        if removed:
+            backend.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, remove=idx)
+            backend.refine(lc["extra_iterations"])
+            sm.diagnose(t_kf, WARN, self.scans.name,
+                        f"loop closure X({j})-X({k}) ({kind}) removed after the update: residual chi2 {c2:.1f} > "
+                        f"{gate:.1f} (the Cauchy kernel down-weighted it; removed from iSAM2)")
+        else:
+            sm.diagnose(t_kf, OK, self.scans.name, f"loop closure accepted X({j})-X({k}) ({kind}): {why}; "
+                                                   f"residual chi2 after the update {c2:.1f}")
+        sm.reload_newest(k)
+        traj = sm.planar_trajectory(k + 1)
+        for i in self.scans.pose2:             # old keyframes moved: the next gate uses where they are now
+            self.scans.pose2[i] = traj[i - backend.k0]
+        entry = {"t": sm.stamp_ns(t_kf), "j": j, "k": k, "kind": kind, "accepted": True, "removed": bool(removed),
+                 "chi2_after": c2, "reason": why, "update_s": time.perf_counter() - t_up}
+        if before is not None:
+            ts = [sm.stamp_ns(sm.keyframe_time(i)) for i in range(backend.k0, k + 1)]
+            entry["before"] = [[t, *p] for t, p in zip(ts, before.tolist())]
+            entry["after"] = [[t, *p] for t, p in zip(ts, traj.tolist())]
+        self.closures.append(entry)
+        return not removed
+
+
+class InjectedClosures:
+    """Closures given by the caller, inserted as if verification had passed (tests: a wrong closure that slipped
+    through must be down-weighted and removed). `closures`: [(j, k, (x, y, yaw)), ...]."""
+
+    def __init__(self, closures, loop: LoopClosure):
+        self.by_k: dict[int, list] = {}
+        for j, k, rel in closures:
+            self.by_k.setdefault(int(k), []).append((int(j), np.asarray(rel, float)))
+        self.loop = loop
+
+    def after_update(self, k: int, t_kf: float) -> None:
+        for j, rel in self.by_k.get(k, []):
+            self.loop.add(j, k, t_kf, rel, INJECTED_COV3, "injected", "injected by the caller, verification bypassed")
 
 
 def planar(pose) -> np.ndarray:
@@ -146,4 +283,5 @@ def planar(pose) -> np.ndarray:
     return np.array([t[0], t[1], pose.rotation().yaw()])
 
 
-__all__ = ["KeyframeScans", "DegeneracyReport", "icp_params", "loop_params", "planar", "between"]
+__all__ = ["KeyframeScans", "DegeneracyReport", "ScanMatch", "LoopClosure", "InjectedClosures", "icp_params",
+           "loop_params", "planar", "between"]
