@@ -2,7 +2,8 @@
 
 Every segment starts and ends at rest and follows a trapezoidal (or triangular) profile under the
 acceleration limits, so the travelled distance s(t) and heading theta(t) are exact closed-form functions of t
-(piecewise quadratic). Position is then integrated numerically from them (see simulate.py).
+(piecewise quadratic). Position is then integrated numerically from them (see simulate.py). On ground with
+ramps, s and theta describe the horizontal path: s is horizontal distance and theta the heading (yaw).
 """
 from __future__ import annotations
 

@@ -2,6 +2,13 @@
 
 Units: SI; angles in scenario files are degrees only where the key says so (`angle_deg`, `mount_rpy_deg`).
 Noise densities are continuous-time (per sqrt(Hz)): the per-sample sigma is density * sqrt(rate).
+
+Optional realism, every part off by default (an old scenario simulates exactly as before):
+- `[[world.ground.ramp]]`: smooth ramps, so truth is 3D (z, roll, pitch) and the IMU and wheels see it
+  (graphfuse.sim.terrain);
+- `[sensors.imu.orientation]`: the IMU reports its orientation in an ENU world, as an AHRS does;
+- `[rover.skid_steer]`: the encoder-derived yaw rate is scaled and noisy while the driver's covariance
+  says otherwise.
 """
 from __future__ import annotations
 
@@ -10,6 +17,7 @@ from pathlib import Path
 
 from graphfuse.config import B, ConfigError, F, I, L, S, V, load_toml, validate
 from graphfuse.sim.kidnap import KIDNAP
+from graphfuse.sim.terrain import MAX_SLOPE
 
 SEGMENT = {
     "kind": S(choices=("hold", "straight", "arc", "turn")),
@@ -19,6 +27,32 @@ SEGMENT = {
     "radius": F(1.0, min=0.05, help="arc: radius m"),
     "angle_deg": F(0.0, min=-3600.0, max=3600.0, help="arc/turn: heading change, left positive"),
     "angular_speed": F(0.5, min=0.01, max=6.0, help="turn: cruise yaw rate rad/s"),
+}
+
+RAMP = {
+    "direction_deg": F(0.0, min=-360.0, max=360.0,
+                       help="horizontal direction the ground rises along (for rise > 0), degrees from map x"),
+    "start": F(help="m along the direction from the map origin where the ramp begins"),
+    "end": F(help="m along the direction where it ends (> start)"),
+    "rise": F(min=-100.0, max=100.0, help="height change from start to end, m"),
+}
+
+IMU_ORIENTATION = {
+    "enabled": B(False, help="report the orientation of imu_link in an ENU world (an AHRS / magnetometer IMU)"),
+    "roll_pitch_noise": F(0.005, min=0.0, max=1.0, help="white noise sigma on roll and pitch, rad"),
+    "yaw_noise": F(0.01, min=0.0, max=1.0, help="white noise sigma on yaw, rad"),
+    "yaw_drift_rate": F(0.0, min=-0.1, max=0.1, help="linear yaw drift, rad/s"),
+    "yaw_drift_random_walk": F(0.0, min=0.0, max=0.1, help="random-walk yaw drift, rad/sqrt(s)"),
+    "yaw_offset_deg": F(0.0, min=-360.0, max=360.0, help="constant yaw of the map in the IMU's world, degrees"),
+}
+
+SKID_STEER = {
+    "enabled": B(False, help="skid-steer rover: the encoders' yaw rate is far from the true one"),
+    "yaw_rate_scale": F(0.6, min=0.05, max=5.0, help="encoder-derived yaw rate / true yaw rate"),
+    "yaw_rate_noise": F(0.0, min=0.0, max=5.0,
+                        help="white noise on the reported yaw rate while the wheels turn, rad/s"),
+    "reported_yaw_rate_sigma": F(0.05, min=1e-6, max=10.0,
+                                 help="yaw rate sigma the driver writes in twist_covariance, rad/s"),
 }
 
 MOUNT = {"mount_xyz": V(3, [0.0, 0.0, 0.0]), "mount_rpy_deg": V(3, [0.0, 0.0, 0.0])}
@@ -33,6 +67,7 @@ SCHEMA = {
         "polygons": L([], help="[[[x, y], ...], ...] closed polygons"),
         "landmarks": L([], help="[[x, y], ...] poles seen by the laser"),
         "landmark_radius": F(0.05, min=0.001),
+        "ground": {"ramp": [RAMP]},
     },
     "route": {
         "initial_hold": F(0.0, min=0.0, help="seconds stationary before the segments"),
@@ -46,6 +81,7 @@ SCHEMA = {
         "wheel_radius": F(0.1, min=0.01, max=2.0),
         "ticks_per_rev": I(4096, min=1, max=10_000_000),
         "initial_pose": V(3, [0.0, 0.0, 0.0], help="x, y, yaw(rad) in map"),
+        "skid_steer": SKID_STEER,
     },
     "sensors": {
         "wheel": {
@@ -64,6 +100,7 @@ SCHEMA = {
             "gyro_bias_random_walk": F(0.0, min=0.0, max=0.1),
             "accel_bias_random_walk": F(0.0, min=0.0, max=1.0),
             "delay": F(0.002, min=0.0, max=5.0), "delay_jitter": F(0.0, min=0.0, max=1.0),
+            "orientation": IMU_ORIENTATION,
             **MOUNT,
         },
         "laser": {
@@ -139,6 +176,17 @@ def _check_consistency(sc: dict, where: str) -> None:
     for i, s in enumerate(sc["slip"]):
         if s["end"] <= s["start"]:
             raise ConfigError(f"{where}: slip[{i}].end: expected > start ({s['start']}), found {s['end']}")
+    for i, r in enumerate(sc["world"]["ground"]["ramp"]):
+        w = f"{where}: world.ground.ramp[{i}]"
+        if r["end"] <= r["start"]:
+            raise ConfigError(f"{w}.end: expected > start ({r['start']}), found {r['end']}")
+        slope = 15.0 / 8.0 * abs(r["rise"]) / (r["end"] - r["start"])     # smootherstep's steepest point
+        if slope > MAX_SLOPE:
+            raise ConfigError(f"{w}.rise: expected a steepest slope 15/8 |rise| / (end - start) <= {MAX_SLOPE:g} "
+                              f"(45 degrees), found {slope:.3g}")
+    if sc["world"]["ground"]["ramp"] and sc["kidnap"]:
+        raise ConfigError(f"{where}: kidnap: expected no [[kidnap]] with world.ground ramps (a kidnap on uneven "
+                          f"ground is not modelled), found {len(sc['kidnap'])}")
     laser = sc["sensors"]["laser"]
     if laser["range_max"] <= laser["range_min"]:
         raise ConfigError(f"{where}: sensors.laser.range_max: expected > range_min, found {laser['range_max']}")
