@@ -92,3 +92,20 @@ def test_a_ros1_bag_converts_to_mcap_and_back(tmp_path, test2_bag):
     rec = read_bag(test2_bag)
     write_bag(rec, tmp_path / "t2")
     assert_same_recording(rec, read_bag(tmp_path / "t2"))
+
+
+def test_non_finite_states_are_never_written(tmp_path):
+    """A state with a NaN pose reaches neither the output bag's /odometry/filtered and /tf nor a TUM file."""
+    from graphfuse.estimate_log import DiagnosticRecorder, EstimateLog, InnovationRecorder, StateTable
+    from graphfuse.io.estimate_bag import estimate_log_to_recording
+    from graphfuse.io.tum import read_tum, write_states_tum
+    n = 3
+    pose = np.array([[0.0] * 6, [np.nan] * 6, [1.0, 0, 0, 0, 0, 0]])
+    st = StateTable(np.arange(n, dtype=np.int64) * 10**8, pose, np.tile(np.eye(6), (n, 1, 1)), np.zeros((n, 6)),
+                    np.full((n, 6, 6), np.nan), np.full((n, 6), np.nan), np.full((n, 6, 6), np.nan))
+    log = EstimateLog("x", "odom", "base_link", st, InnovationRecorder().build(), DiagnosticRecorder().build())
+    rec = estimate_log_to_recording(log)
+    assert len(rec["/odometry/filtered"]) == 2 and np.isfinite(rec["/odometry/filtered"]["position"]).all()
+    assert len(rec["/tf"]) == 2
+    write_states_tum(tmp_path / "t.tum", st)
+    assert len(read_tum(tmp_path / "t.tum")) == 2

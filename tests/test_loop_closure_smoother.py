@@ -138,3 +138,15 @@ def test_corridor_scans_inflate_covariance_along_the_corridor_and_say_so(corrido
     # no worse than wheels + IMU alone (whose own corridor NEES is 6.2: the turn-around is hard for both)
     assert np.nanmean(m.series["nees"]) < np.nanmean(mp.series["nees"]), "scan factors made it overconfident"
     assert m.ate.rmse < mp.ate.rmse
+
+
+def test_corridor_smoothed_not_worse_than_online(corridor_runs):
+    """Regression (branch corridor-fix): with a 1 mrad yaw floor on every degenerate corridor match the scan
+    chain was weaker in heading than the gyro, so the final smoothed trajectory took the gyro's noise
+    (+0.6 deg of heading in the first 20 s) and came out a rigidly rotated copy of the truth: smoothed ATE
+    0.258 m against 0.206 m online. Measured after the fix: online 0.048 m, smoothed 0.045 m."""
+    _, truth, logs = corridor_runs
+    log = logs["scan"]
+    online, smoothed = evaluate_states(log.states, truth), evaluate_states(log.smoothed, truth)
+    assert smoothed.ate.rmse <= online.ate.rmse, (smoothed.ate.rmse, online.ate.rmse)
+    assert smoothed.ate.rmse < 0.1, smoothed.ate.rmse

@@ -96,13 +96,16 @@ def test_imu_dropout_grows_sigma_and_recovers(sts):
     s = log.states
     t = (s.t - s.t[0]) / 1e9
     sig_yaw = np.sqrt(s.pose_cov[:, 5, 5])
-    before, end_gap, after = (np.searchsorted(t, x) for x in (11.9, 21.9, 33.0))
+    before, end_gap = (np.searchsorted(t, x) for x in (11.9, 21.9))
     assert sig_yaw[end_gap] > 1.5 * sig_yaw[before], (sig_yaw[before], sig_yaw[end_gap])
     msgs = " | ".join(log.diagnostics.message)
     assert "imu data missing" in msgs and "imu data back" in msgs, msgs
-    # after the IMU returns the bias state is informed again: its sigma shrinks from the end of the gap
+    # after the IMU returns the bias state is informed again: its sigma, grown over the gap, shrinks by the end
+    # of the run (the straight after the gap carries little yaw-rate information; the final stop, with its
+    # no-rotation factor, a lot: measured 0.837 mrad/s before the gap, 0.895 at its end, 0.858 at the end)
     sb = np.sqrt(s.bias_cov[:, 5, 5])
-    assert sb[after] < sb[end_gap]
+    assert sb[end_gap] > sb[before]
+    assert sb[-1] < sb[end_gap]
     m = evaluate_states(s, truth_from_recording(rec.split_truth()[1]))
     assert abs(m.heading.final) < 0.1
 
@@ -212,3 +215,23 @@ def test_wrong_imu_mount_is_reset_not_silent(sts):
     errs = [m for lvl, m in zip(log.diagnostics.level, log.diagnostics.message) if lvl == 2]
     assert any("failure test" in m for m in errs)
     assert np.all(np.isfinite(log.states.pose)) and np.all(np.isfinite(log.smoothed.pose))
+
+
+def test_imu_sign_flip_is_caught_and_the_imu_dropped(sts):
+    """The IMU z axis negated (gyro z, accel z): gravity at rest points down in the base frame (ERROR), the graph
+    cannot explain the accelerometer (accel-bias resets), and after `failure.max_consecutive_resets` on
+    consecutive keyframes the IMU is no longer fused: the wheels carry a finite, sane estimate."""
+    bad = apply_faults(sts, [{"kind": "imu-sign", "axis": "z"}])
+    log = run("smoother", bad)
+    errs = [m for lvl, m in zip(log.diagnostics.level, log.diagnostics.message) if lvl == 2]
+    assert any("gravity at rest points 180 deg" in m for m in errs), errs[:3]
+    assert any("the IMU is not fused from" in m for m in errs)
+    assert log.meta["resets"] == 5 and log.meta["imu_disabled_at"] is not None
+    assert np.all(np.isfinite(log.states.pose)) and np.all(np.isfinite(log.smoothed.pose))
+    truth = truth_from_recording(sts.split_truth()[1])
+    assert evaluate_states(log.states, truth).ate.rmse < 0.5
+    # batch solves once at the end: it cannot reset, but it must not be silent either
+    batch = run("smoother-batch", bad)
+    errs = [m for lvl, m in zip(batch.diagnostics.level, batch.diagnostics.message) if lvl == 2]
+    assert any("the batch solution fails test" in m for m in errs), errs
+    assert batch.meta["batch_keyframes_failing"] > 0

@@ -75,7 +75,7 @@ def test_default_study_runs_every_estimator_and_skips_one_that_fails_to_import(m
                                           "imu_r_x10", "duplicated_wheel"]
     # duplicated_wheel is a config variant: run only by the estimators that have one, the others are "n/a"
     dup = {j.estimator for j in plan.jobs if j.fault == "duplicated_wheel"}
-    assert dup == {"ekf", "ekf+bias"} & set(real_available())
+    assert dup == {"ekf", "ekf+bias", "smoother", "smoother-fixed-lag", "smoother-batch"} & set(real_available())
     assert all(("duplicated_wheel", e) in plan.not_applicable for e in set(real_available()) - dup)
     for j in plan.jobs:        # "{scenario}" in an option is replaced by the job's own scenario file
         assert all("{scenario}" not in str(v) for _, v in j.options)
@@ -244,10 +244,16 @@ def test_fault_effects_show_in_the_summary(baseline_rerun):
     now, _, names = baseline_rerun
     for e in (n for n in names if n in IMU_FUSING):
         nom, flip, off = now[("nominal", e)], now[("imu_sign_flip", e)], now[("imu_offset_100ms", e)]
-        # sign flip, no gating: NIS far outside its band, heading error up
-        if all(s["accepted"] == 1.0 for s in flip["nis"].values()):
-            assert flip["nis_mean_per_dof_max"] > 10 * nom["nis_mean_per_dof_max"], e
-        assert abs(flip["heading_final_rad"]) > max(3 * abs(nom["heading_final_rad"]), math.radians(20)), e
+        if flip.get("resets"):
+            # an estimator with failure detection (the smoother) must catch the sign flip, say so (resets), and
+            # keep its heading by no longer fusing the IMU it cannot explain
+            assert nom.get("resets") == 0 and flip["resets"] >= 1, e
+            assert abs(flip["heading_final_rad"]) < math.radians(20), e
+        else:
+            # sign flip, no gating: NIS far outside its band, heading error up
+            if all(s["accepted"] == 1.0 for s in flip["nis"].values()):
+                assert flip["nis_mean_per_dof_max"] > 10 * nom["nis_mean_per_dof_max"], e
+            assert abs(flip["heading_final_rad"]) > max(3 * abs(nom["heading_final_rad"]), math.radians(20)), e
         # +100 ms IMU offset: the turn lag grows by about the offset, the wheel yaw innovations turn coloured
         assert off["lag_s"] > nom["lag_s"] + 0.05, e
         wheel = [k for k in nom["innovation_rho1_yaw"] if "wheel" in k or "odom" in k]

@@ -528,7 +528,8 @@ def run_job(job: Job) -> dict:
                                                                  for a, b in windows],
                   "runtime_s": runtime, "check": {"input": _check_summary(check_input),
                                                   "faulted": _check_summary(check_faulted)},
-                  "diagnostics": _diagnostic_counts(log), "estimator_output": chatter.getvalue()[-4000:],
+                  "diagnostics": _diagnostic_counts(log), "resets": log.meta.get("resets"),
+                  "estimator_output": chatter.getvalue()[-4000:],
                   "metrics": m.to_dict()}
         series = _series_arrays(m, truth, opts)
     except Exception as e:        # a failing estimator is a result to report, not a crash of the study

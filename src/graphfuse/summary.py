@@ -21,6 +21,8 @@ Columns (online estimate):
   sensor the position error of dead-reckoning fusion cannot come back, so "never" there is the honest answer);
   sigma_yaw_t0_rad / sigma_yaw_t1_rad: yaw sigma at the dropout's start and end
 - gyro_bias_error_z, gyro_bias_sigma_z: final gyro-z bias error and its sigma (estimators with a bias state)
+- resets: the smoother's failure resets (a failure test tripped and it restarted from the last good keyframe);
+  None for estimators without failure detection
 - runtime_s: estimator run time (wall clock; the only column that differs between identical runs)
 """
 from __future__ import annotations
@@ -106,6 +108,7 @@ def row_from_metrics(rec: dict) -> dict:
     row["gyro_bias_error_z"] = _get(on, "gyro_bias", "final_error", 2)
     row["gyro_bias_sigma_z"] = _get(on, "gyro_bias", "final_sigma", 2)
     row["transform_age_mean_s"] = _get(m, "transform_age", "mean")
+    row["resets"] = rec.get("resets")             # failure resets of an estimator that has them (the smoother)
     chk = _get(rec, "check", "faulted", "summary") or {}
     row["check_warn"], row["check_error"] = chk.get("warn"), chk.get("error")
     row["check_codes"] = sorted({f["code"] for f in _get(rec, "check", "faulted", "findings") or []})
@@ -176,6 +179,7 @@ MD_COLUMNS = [
      f"{math.degrees(r['sigma_yaw_t0_rad']):.2f}→{math.degrees(r['sigma_yaw_t1_rad']):.2f}"),
     ("gyro-z bias err mrad/s (±1σ)", lambda r: "–" if r.get("gyro_bias_error_z") is None else
      f"{1000 * r['gyro_bias_error_z']:+.2f} (±{_f(r.get('gyro_bias_sigma_z'), '{:.2f}', 1000.0)})"),
+    ("resets", lambda r: "–" if r.get("resets") is None else str(r["resets"])),
     ("runtime s", lambda r: _f(r.get("runtime_s"), "{:.2f}")),
 ]
 

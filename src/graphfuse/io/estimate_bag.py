@@ -7,11 +7,12 @@ transform per state (this output is its only owner); /diagnostics has one Diagno
 """
 from __future__ import annotations
 
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 
-from graphfuse.estimate_log import EstimateLog
+from graphfuse.estimate_log import EstimateLog, StateTable
 from graphfuse.io.messages import DIAG, ODOM, TF
 from graphfuse.recording import Recording, Topic
 from graphfuse.transforms import quat_from_rpy
@@ -23,6 +24,9 @@ def _strs(n: int, s: str) -> np.ndarray:
 
 def estimate_log_to_recording(log: EstimateLog) -> Recording:
     st = log.states
+    finite = np.isfinite(st.pose).all(axis=1)
+    if not finite.all():          # a non-finite pose is never written to an output bag
+        st = StateTable(*(getattr(st, f.name)[finite] for f in fields(StateTable)))
     n = len(st)
     q = quat_from_rpy(st.pose[:, 3], st.pose[:, 4], st.pose[:, 5]).reshape(n, 4)
     twist = np.nan_to_num(st.twist, nan=0.0)

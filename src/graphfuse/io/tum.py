@@ -74,10 +74,13 @@ def write_tum(path: str | os.PathLike, t_ns, position, orientation) -> None:
 
 
 def write_states_tum(path: str | os.PathLike, states: StateTable) -> None:
-    """Export an EstimateLog state table (x y z roll pitch yaw) as a TUM trajectory."""
+    """Export an EstimateLog state table (x y z roll pitch yaw) as a TUM trajectory. A non-finite pose is never
+    written (the estimator's diagnostics say why it has one)."""
     pose = np.asarray(states.pose, float).reshape(-1, 6)
+    ok = np.isfinite(pose).all(axis=1)
+    pose = pose[ok]
     q = quat_from_rpy(pose[:, 3], pose[:, 4], pose[:, 5]).reshape(-1, 4)
-    write_tum(path, states.t, pose[:, :3], q)
+    write_tum(path, np.asarray(states.t)[ok], pose[:, :3], q)
 
 
 def write_odometry_tum(path: str | os.PathLike, topic: Topic) -> None:

@@ -56,6 +56,8 @@ SCHEMA = {
         "robust_k": F(1.345, min=0.01, max=100.0, help="kernel width in sigmas"),
         "covariance_scale": F(1.0, min=1e-6, max=1e6),
         "default_sigmas": V(3, [0.05, 0.05, 0.05], min=1e-9, help="vx vy wz sigmas when messages carry no covariance"),
+        "min_twist_sigmas": V(3, [0.0, 0.0, 0.0], min=0.0, help="vx vy wz: per-axis floor on the messages' twist "
+                                                               "sigmas (a driver that claims too little; 0: none)"),
         "min_sigma_xy": F(1e-4, min=1e-9, max=1.0),
         "min_sigma_yaw": F(1e-5, min=1e-9, max=1.0),
         "timeout": F(0.2, min=0.001, max=100.0, help="seconds between messages beyond which twist is not integrated"),
@@ -77,16 +79,21 @@ SCHEMA = {
         "max_gyro_std": F(0.05, min=0.0, max=10.0, help="rad/s: gyro spread within a keyframe interval"),
         "max_accel_std": F(0.5, min=0.0, max=100.0, help="m/s^2: accelerometer spread within the interval"),
         "velocity_sigma": F(0.005, min=1e-6, max=10.0, help="m/s of the zero-velocity factor"),
+        "rotation_sigma": F(1e-4, min=1e-7, max=10.0, help="rad per keyframe of the no-rotation factor"),
     },
     "failure": {
         "max_speed": F(10.0, min=0.01, max=1e4, help="m/s: a faster estimate is a failure"),
         "max_accel_bias": F(1.0, min=1e-6, max=100.0, help="m/s^2, norm (LIO-SAM resets above 1.0)"),
         "max_gyro_bias": F(0.5, min=1e-6, max=100.0, help="rad/s, norm"),
+        "max_initial_tilt_deg": F(45.0, min=1.0, max=180.0, help="gravity at rest further than this from the base's "
+                                                                 "up axis: a wrong mount or axis sign (ERROR)"),
         "step_gate": F(1e-9, min=0.0, max=0.5, help="tail probability of the chi-square gate on the wheel-vs-IMU "
                                                     "step; an IMU interval beyond it (and beyond the physical "
                                                     "bounds below) is rejected; 0: off"),
         "step_max_yaw_rate": F(3.0, min=0.0, max=1e4, help="rad/s: wheel-vs-IMU yaw disagreement that is impossible"),
         "step_max_speed": F(3.0, min=0.0, max=1e4, help="m/s: wheel-vs-IMU position disagreement per second"),
+        "max_consecutive_resets": I(5, min=1, max=1000000, help="resets on this many consecutive keyframes: the IMU "
+                                                                 "is not fused from there on (ERROR)"),
         "reset_position_sigma": F(0.5, min=1e-6, max=1e3, help="m: prior after a reset"),
         "reset_rotation_sigma": F(0.1, min=1e-6, max=10.0, help="rad"),
         "reset_velocity_sigma": F(1.0, min=1e-6, max=100.0, help="m/s"),
@@ -109,6 +116,11 @@ SCHEMA = {
         "covariance_scale": F(1.4, min=1e-3, max=1e3, help="on sigma^2 H^-1; 1.4 from Monte-Carlo re-matching"),
         "min_sigma_xy": F(1e-3, min=1e-9, max=1.0, help="m, added to the ICP covariance"),
         "min_sigma_yaw": F(1e-3, min=1e-9, max=1.0, help="rad, added: bounds the information (ICP yaw bias ~ 0.3 mrad)"),
+        "degenerate_min_sigma_yaw": F(2e-4, min=1e-9, max=1.0, help="rad, added instead of min_sigma_yaw to a "
+                                      "degenerate (corridor) match: its yaw from two long walls is good to ~0.05 mrad "
+                                      "on straights, and 1 mrad per match would leave the heading to the gyro"),
+        "degenerate_sigma_yaw_per_rad": F(0.05, min=0.0, max=10.0, help="rad of yaw sigma per rad of matched "
+                                          "rotation, added to a degenerate match (ICP under-measures turns by ~0.5 %)"),
         "min_fitness": F(0.5, min=0.0, max=1.0, help="below it the match is not used"),
     },
     "loop_closure": {

@@ -198,6 +198,14 @@ class RoverSmoother:
             if b - self.t_start >= 0.2:
                 i = (imu.t >= self.t_start) & (imu.t <= b)
                 up = self.R_bi @ np.mean(imu.acc[i], axis=0)      # specific force at rest = +g along up
+                tilt = float(np.degrees(np.arccos(np.clip(up[2] / np.linalg.norm(up), -1.0, 1.0))))
+                if tilt > self.cfg["failure"]["max_initial_tilt_deg"]:
+                    self.diagnose(self.t_start, ERROR, self.imu_name,
+                                  f"gravity at rest points {tilt:.0f} deg away from the base's up axis (accelerometer "
+                                  f"mean {np.round(up, 2).tolist()} m/s^2 in {self.base}): a ground rover is not "
+                                  f"tilted that much; the IMU mount (static TF) or an axis sign is wrong; starting "
+                                  f"level")
+                    return np.eye(3), "level (gravity implausible)"
                 roll, pitch = np.arctan2(up[1], up[2]), np.arctan2(-up[0], np.hypot(up[1], up[2]))
                 return gtsam.Rot3.Ypr(0.0, pitch, roll).matrix(), \
                     f"from gravity over the first {b - self.t_start:.1f} s still"
@@ -257,9 +265,20 @@ class RoverSmoother:
         ic = self.cfg["imu"]
         bias_sig = np.array([ic["initial_accel_bias_sigma"]] * 3 + [ic["initial_gyro_bias_sigma"]] * 3)
         self.resets.append({"t": self.stamp_ns(s.b), "k": k, "test": test, "message": message})
-        self.diagnose(s.b, ERROR, self.name, f"failure test '{test}' at keyframe X({k}), t={s.b:.2f} s: {message}; "
-                                             f"reset {len(self.resets)}: re-initialised from the last good keyframe "
-                                             f"X({k - 1}) with inflated priors")
+        n = len(self.resets)
+        self.consecutive = self.consecutive + 1 if self.last_reset_k == k - 1 else 1
+        self.last_reset_k = k
+        if n <= 3 or n in (10, 100, 1000, 10000):
+            self.diagnose(s.b, ERROR, self.name, f"failure test '{test}' at keyframe X({k}), t={s.b:.2f} s: {message}; "
+                                                 f"reset {n}: re-initialised from the last good keyframe X({k - 1}) "
+                                                 f"with inflated priors")
+        if self.consecutive == f["max_consecutive_resets"] and self.imu_source.imu is not None:
+            # the same failure on every keyframe: the IMU cannot be fused as given (sign, mount, units)
+            self.imu_source.imu = None
+            self.diagnose(s.b, ERROR, self.imu_name, f"{self.consecutive} consecutive resets (last: '{test}'): the "
+                                                     f"IMU is not fused from t={s.b:.2f} s on; wheels and the other "
+                                                     f"sources carry the estimate")
+            self.imu_disabled_at = self.stamp_ns(s.b)
         self.start_segment(k, gtsam.Pose3(gtsam.Rot3(R), pose.translation()), vel, bias,
                            [f["reset_rotation_sigma"]] * 3, f["reset_position_sigma"], f["reset_velocity_sigma"],
                            bias_sig)
@@ -268,6 +287,7 @@ class RoverSmoother:
     # -- the keyframe loop ------------------------------------------------------------------------------------
     def run(self) -> EstimateLog:
         self.states, self.smoothed_parts, self.resets = StateCollector(), [], []
+        self.consecutive, self.last_reset_k, self.imu_disabled_at = 0, -2, None
         self.gtsam_s, self.update_s = 0.0, []
         self.every = self.cfg["solver"]["marginals_every"]
         self.last_cov, self.cov_world, self.cov_v = (None, None), np.full((6, 6), np.nan), np.zeros((3, 3))
@@ -370,10 +390,20 @@ class RoverSmoother:
         cfg = self.cfg
         self.gtsam_s += self.backend.gtsam_s
         self.update_s += self.backend.update_s
-        smoothed = StateCollector()
+        smoothed, failing = StateCollector(), []
         for k, (pose, vel, bias, cx, cb) in enumerate(self.smoothed_parts):
             t_kf = self.keyframe_time(k)
             smoothed.add(self.stamp_ns(t_kf), pose, vel, bias, cx, cb, self.omega_body(t_kf, bias))
+            if not self.backend.online:     # batch solves at the end: its failure tests can only run here
+                failed = health.check(pose, vel, bias, cfg["failure"])
+                if failed is not None:
+                    failing.append((k, t_kf, *failed))
+        if failing:
+            k, t_kf, test, message = failing[0]
+            self.diagnose(t_kf, ERROR, self.name, f"the batch solution fails test '{test}' at {len(failing)} of "
+                                                  f"{len(self.smoothed_parts)} keyframes, first X({k}) at "
+                                                  f"t={t_kf:.2f} s: {message} (batch has no online estimate to "
+                                                  f"reset from: the solution is reported as it is)")
         smoothed_table = smoothed.build()
         online = self.states.build() if self.backend.online else smoothed_table
         meta = {"solver": cfg["solver"]["kind"], "keyframes": self.n_kf, "odom_topic": self.odom_name,
@@ -384,8 +414,8 @@ class RoverSmoother:
                 "online_is_causal": self.backend.online, "notes": self.notes,
                 "selection": cfg.get("_selection_source", self.sel.source),
                 "two_d_mode": self.sel.two_d_mode,
-                "resets": len(self.resets), "failures": self.resets,
-                "imu_steps_rejected": self.imu_source.rejections,
+                "resets": len(self.resets), "failures": self.resets, "imu_disabled_at": self.imu_disabled_at,
+                "imu_steps_rejected": self.imu_source.rejections, "batch_keyframes_failing": len(failing),
                 "standstills": self.standstill.count,
                 "orientation_factors": self.orientation.used if self.orientation else 0}
         if self.scans is not None:

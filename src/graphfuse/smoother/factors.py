@@ -11,7 +11,7 @@
   `two_d_mode` also an absolute level (attitude) factor;
 - IMU orientation: AttitudeFactorPose3 (roll, pitch) and a Huber-robust PoseRotationPrior3D on yaw, or a
   rotation between factor when the orientation is fused differentially;
-- a zero-velocity PriorFactorVector(V(k), 0) while the rover stands;
+- a zero-velocity PriorFactorVector(V(k), 0) and a no-rotation between factor while the rover stands;
 - while the IMU is missing: a weak velocity random walk BetweenFactorVector(V(k-1), V(k)) and the bias
   random walk BetweenFactorConstantBias, so that V and B stay determined (no "Indeterminate linear system");
 - priors on X(k0), V(k0), B(k0) at the start of a segment (keyframe 0, or after a failure reset);
@@ -131,6 +131,13 @@ def zero_velocity_factor(k: int, sigma: float) -> gtsam.PriorFactorVector:
     return gtsam.PriorFactorVector(V(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, sigma))
 
 
+def no_rotation_factor(k: int, sigma: float) -> gtsam.BetweenFactorPose3:
+    """A standing rover does not rotate: relative rotation of X(k-1), X(k) near identity, translation free (the
+    zero-velocity factor and the wheels carry it)."""
+    sig = np.array([sigma, sigma, sigma, LOOSE, LOOSE, LOOSE])
+    return gtsam.BetweenFactorPose3(X(k - 1), X(k), gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(sig))
+
+
 def imu_factor(k: int, pim) -> gtsam.CombinedImuFactor:
     return gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim)
 
@@ -144,7 +151,8 @@ def imu_missing_factors(k: int, dt: float, cfg: dict) -> list:
                                             gtsam.noiseModel.Diagonal.Sigmas(sb))]
 
 
-def scan_covariance6(rel: np.ndarray, cov3: np.ndarray, min_sigma_xy: float, min_sigma_yaw: float) -> np.ndarray:
+def scan_covariance6(rel: np.ndarray, cov3: np.ndarray, min_sigma_xy: float, min_sigma_yaw: float,
+                     sigma_yaw_per_rad: float = 0.0) -> np.ndarray:
     """6x6 Pose3-tangent covariance of a planar ICP result (x, y, theta) with covariance `cov3` over those
     parameters in the frame of the first pose: rotated into the measured pose's own frame (GTSAM's local
     error), plus a floor, and with roll, pitch, z unconstrained (LOOSE).
@@ -152,11 +160,13 @@ def scan_covariance6(rel: np.ndarray, cov3: np.ndarray, min_sigma_xy: float, min
     The floor is added (independent noise), not a max on the diagonal: in a corridor the yaw marginal is
     large only through its coupling with the inflated along-corridor direction, while yaw given x stays
     tight; only an added term bounds the information in every direction (ICP's small bias accumulates
-    over chains of matches otherwise)."""
+    over chains of matches otherwise). `sigma_yaw_per_rad` adds a yaw term proportional to the matched rotation
+    |rel[2]|: ICP under-measures rotation by about 0.5 % (a bias met only while turning)."""
     c, s = np.cos(rel[2]), np.sin(rel[2])
     J = np.array([[0.0, 0.0, 1.0], [c, s, 0.0], [-s, c, 0.0]])   # (yaw, x', y') <- (dx, dy, dth)
     P = J @ cov3 @ J.T
-    P = 0.5 * (P + P.T) + np.diag([min_sigma_yaw ** 2, min_sigma_xy ** 2, min_sigma_xy ** 2])
+    var_yaw = min_sigma_yaw ** 2 + (sigma_yaw_per_rad * float(rel[2])) ** 2
+    P = 0.5 * (P + P.T) + np.diag([var_yaw, min_sigma_xy ** 2, min_sigma_xy ** 2])
     cov = np.zeros((6, 6))
     # 1 rad / 1 m: nothing next to the planar sigmas, and a condition number batch marginals can still factor
     cov[0, 0] = cov[1, 1] = cov[5, 5] = SCAN_FREE ** 2

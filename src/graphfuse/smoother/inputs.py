@@ -110,6 +110,10 @@ def wheel_stream(rec: Recording, name: str, cfg: dict, t0: int, diag: list) -> W
     topic = rec[name]
     twist = np.concatenate([topic["linear"][:, :2], topic["angular"][:, 2:3]], axis=1)
     cov = topic["twist_covariance"][:, [0, 1, 5]][:, :, [0, 1, 5]] * cfg["covariance_scale"]
+    floor = np.square(np.asarray(cfg["min_twist_sigmas"], float))
+    if np.any(floor > 0):       # a driver that claims too little noise on some axis (skid steer: yaw rate)
+        d = np.einsum("nii->ni", cov)
+        d[...] = np.where(np.isfinite(d) & (d > 0) & (d != -1), np.maximum(d, floor), d)
     ok = _finite_rows(twist, cov)
     if not ok.all():
         diag.append((int(topic.stamp[0]), WARN, name, f"{int((~ok).sum())} messages with NaN/inf dropped"))

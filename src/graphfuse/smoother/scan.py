@@ -176,7 +176,10 @@ class ScanMatch:
                 s.diagnostics.append((s.b, WARN, scans.name, f"scan match X({i})->X({k}) not used (fitness "
                                       f"{res.fitness:.2f}, {res.n_inliers} inliers); {self.stats['failed']} so far"))
             return
-        cov6 = factors.scan_covariance6(res.pose, res.cov, sc["min_sigma_xy"], sc["min_sigma_yaw"])
+        # a degenerate (corridor) match: tight yaw floor plus a term for ICP's turn bias (config.py)
+        yaw_floor, per_rad = ((sc["degenerate_min_sigma_yaw"], sc["degenerate_sigma_yaw_per_rad"])
+                              if res.degenerate else (sc["min_sigma_yaw"], 0.0))
+        cov6 = factors.scan_covariance6(res.pose, res.cov, sc["min_sigma_xy"], yaw_floor, per_rad)
         s.graph.add(factors.scan_factor(i, k, res.pose, cov6))
         self.stats["factors"] += 1
         if not self.sm.backend.online and not res.degenerate:
@@ -189,7 +192,8 @@ class ScanMatch:
             if wcov >= 0.9 * n * s.dt:
                 e = res.pose - wd
                 e[2] = wrap_angle(e[2])
-                S = res.cov + wP + np.diag([sc["min_sigma_xy"] ** 2] * 2 + [sc["min_sigma_yaw"] ** 2])
+                S = res.cov + wP + np.diag([sc["min_sigma_xy"] ** 2] * 2
+                                           + [yaw_floor ** 2 + (per_rad * res.pose[2]) ** 2])
                 s.innovations.append((scans.name, ("x", "y", "yaw"), e, S, True))
 
 

@@ -224,8 +224,8 @@ class WheelOdometry:
 
 
 class Standstill:
-    """Zero-velocity factor while the rover stands: the wheels report no motion and the IMU's spread over the
-    interval is at the noise level (a rover carried or sliding moves the IMU)."""
+    """Zero-velocity and no-rotation factors while the rover stands: the wheels report no motion and the IMU's
+    spread over the interval is at the noise level (a rover carried or sliding moves the IMU)."""
 
     def __init__(self, wheel: WheelStream | None, imu: ImuStream | None, cfg: dict, name: str):
         self.w, self.imu, self.c, self.name = wheel, imu, cfg["standstill"], name
@@ -253,6 +253,8 @@ class Standstill:
         s.still = self.is_still(s.a, s.b)
         if s.still:
             s.graph.add(factors.zero_velocity_factor(s.k, self.c["velocity_sigma"]))
+            # no rotation either: what makes the gyro bias observable when the wheels' yaw is not fused
+            s.graph.add(factors.no_rotation_factor(s.k, self.c["rotation_sigma"]))
             if s.pred is not None and s.online:
                 e = -np.asarray(s.pred.velocity())
                 S = np.eye(3) * self.c["velocity_sigma"] ** 2 + s.cov_v_world \
