@@ -134,7 +134,8 @@ class WheelOdometry:
         self.w, self.sel, self.cfg, self.topic = wheel, selection, cfg, topic
         self.fused = {n: n in selection.twist for n in ("vx", "vy", "vyaw")}
         self.vz = "vz" in selection.twist
-        self.gate = chi2.ppf(1.0 - gate_p, 3) if gate_p > 0 else np.inf
+        # the step gate's chi-square quantile per dimension (1-3 fused components), computed once
+        self.gate = {n: chi2.ppf(1.0 - gate_p, n) if gate_p > 0 else np.inf for n in (1, 2, 3)}
         self.was_ok, self.gap_start = True, None
         self.say = RateLimited()
 
@@ -160,7 +161,7 @@ class WheelOdometry:
         nis = float(e @ np.linalg.solve(S, e))
         f = self.cfg["failure"]
         if imu is not None and f["step_gate"] > 0:
-            gate = chi2.ppf(1.0 - f["step_gate"], len(idx))
+            gate = self.gate[len(idx)]
             # Real wheels claim too little noise (skid steer, slip): a chi-square rejection alone would reject
             # honest IMU data. Only a step that is also physically impossible is kept out of the graph.
             yaw_off = abs(e[names.index("yaw")]) if "yaw" in names else 0.0
