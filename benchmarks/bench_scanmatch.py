@@ -104,12 +104,12 @@ def smoother(rec, plot: str | None):
         print(f"loop {name:14s}: online ATE {m.ate.rmse:.3f} m{extra}, mean NEES {m.nees.mean:.2f} (3 dof), "
               f"wall {wall:.1f} s, real-time factor {duration / wall:.1f}x")
     log, m, wall = rows["smoother-scan"]
-    sm = log.meta["scan"]
+    sm, tm = log.meta["scan"], log.meta["timing"]
     kf = log.meta["keyframes"]
     print(f"smoother-scan: {kf} keyframes, {wall / kf * 1e3:.2f} ms/keyframe in all, of which ICP "
-          f"{sm['match_s'] / kf * 1e3:.2f} ms ({sm['matches']} matches, {sm['match_s'] / max(sm['matches'], 1) * 1e3:.2f} "
-          f"ms each); gtsam {log.meta.get('gtsam_s', float('nan')) / kf * 1e3:.2f} ms/keyframe")
-    lat = [c["update_s"] for c in log.meta["closures"] if "update_s" in c]
+          f"{tm['scan_match_s'] / kf * 1e3:.2f} ms ({sm['matches']} matches, "
+          f"{tm['scan_match_s'] / max(sm['matches'], 1) * 1e3:.2f} ms each); gtsam {tm['gtsam_s'] / kf * 1e3:.2f} ms/keyframe")
+    lat = tm["closure_update_s"]
     if lat:
         print(f"per-closure update latency (update + {log.meta['scan']['extra_iterations']} refinements + check): "
               f"median {np.median(lat) * 1e3:.1f} ms, max {np.max(lat) * 1e3:.1f} ms over {len(lat)} closures")

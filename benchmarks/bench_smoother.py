@@ -46,8 +46,9 @@ def main() -> None:
         t0 = time.perf_counter()
         log = registry.run_estimator(name, rec, cfg)
         wall = time.perf_counter() - t0
-        lat = log.meta["update_latency_ms"] or {}
-        g, u = log.meta["gtsam_s"], log.meta["update_s"]
+        timing = log.meta["timing"]
+        lat = timing["update_latency_ms"] or {}
+        g, u = timing["gtsam_s"], timing["update_s"]
         u_ratio = wall / u if u > 0 else float("nan")        # batch: one LM solve, no per-keyframe update
         print(f"{solver:<10} {wall:8.2f} {duration / wall:6.1f}x {u:8.2f} {g:8.2f} {u_ratio:12.2f} {wall / g:11.2f} "
               f"{lat.get('median', float('nan')):10.2f} {lat.get('p99', float('nan')):8.2f} "

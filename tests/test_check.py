@@ -385,3 +385,24 @@ def test_wheel_slip_burst_is_seen_against_the_imu():
     (a0, _), (_, b1) = f.values["intervals"]
     assert a0 == pytest.approx(10.0, abs=0.2) and b1 == pytest.approx(12.0, abs=0.2)
     assert not _nominal_report().find("wheel-vs-imu")
+
+
+def test_wrong_imu_mount_yaw_is_found_with_the_rotation_that_fits():
+    """The static TF says imu_link is not rotated, but the IMU is mounted turned 90 deg (scenario `loop`): gravity
+    and the turn axis cannot see it; the forward acceleration against the wheel speed does (before: nothing)."""
+    import math
+
+    from graphfuse.contracts import check_recording
+    from graphfuse.sim import load_scenario, simulate
+    rec = simulate(load_scenario(scenario_path("loop")))
+    right = [f for f in check_recording(rec).findings if f.code == "imu-mount"]
+    assert right and right[0].level == "ok"
+    tf = rec["/tf_static"]
+    i = list(tf.data["child_frame_id"]).index("imu_link")
+    rot = tf.data["rotation"].copy()
+    rot[i] = [0.0, 0.0, 0.0, 1.0]
+    tf.data["rotation"] = rot
+    wrong = [f for f in check_recording(rec).findings if f.code == "imu-mount"]
+    assert wrong and wrong[0].level == "warn"
+    assert abs(wrong[0].values["yaw_fit_deg"] + 90.0) < 10.0
+    assert "turning its rotation by +" in wrong[0].message and math.isfinite(wrong[0].values["correlation"])

@@ -177,17 +177,26 @@ def test_peer_yaml_on_test2_ends_within_the_peer_tolerance(test2_bag, shared_dat
     assert any("linear acceleration covariance in the messages" in m for m in msgs)
 
 
-def test_impossible_gyro_burst_ends_finite_with_a_failure_diagnostic(sts):
-    """A 1000 rad/s gyro burst: the step gate keeps it out of the graph (ERROR 'step'); with the gate off the
-    graph takes it in, a failure test trips and the smoother resets from the last good keyframe. Either way
-    the run ends finite and near the nominal answer."""
-    bad = sts.copy()
+def _gyro_burst(rec, rate):
+    bad = rec.copy()
     imu = bad["/imu/data"]
     t = (imu.stamp - imu.stamp[0]) / 1e9
     burst = (t > 12.0) & (t < 12.05)                       # during the first straight
     imu.data["angular_velocity"] = imu["angular_velocity"].copy()
-    imu.data["angular_velocity"][burst] = [0.0, 0.0, 1000.0]
+    imu.data["angular_velocity"][burst] = [0.0, 0.0, rate]
+    return bad
+
+
+def test_impossible_gyro_burst_ends_finite_with_a_failure_diagnostic(sts):
+    """A 30 rad/s gyro burst for 50 ms while the wheels drive straight (1.5 rad that never happened; below the
+    35 rad/s full scale, so the input check lets it through): the step gate keeps it out of the graph (ERROR
+    'step'); with the gate off the graph takes it in, a failure test trips and the smoother resets from the last
+    good keyframe. Either way the run ends finite and near the nominal answer. At 1000 rad/s the samples do not
+    even reach the graph: beyond the physical limit, dropped and named."""
     nominal = run("smoother", sts).states.pose[-1, :2]
+    beyond = run("smoother", _gyro_burst(sts, 1000.0))
+    assert any("angular_velocity beyond the physical limit" in m for m in beyond.diagnostics.message)
+    bad = _gyro_burst(sts, 30.0)
     gated = run("smoother", bad)
     errs = [m for lvl, m in zip(gated.diagnostics.level, gated.diagnostics.message) if lvl == 2]
     assert any("failure test 'step'" in m for m in errs), errs
@@ -235,3 +244,12 @@ def test_imu_sign_flip_is_caught_and_the_imu_dropped(sts):
     errs = [m for lvl, m in zip(batch.diagnostics.level, batch.diagnostics.message) if lvl == 2]
     assert any("the batch solution fails test" in m for m in errs), errs
     assert batch.meta["batch_keyframes_failing"] > 0
+
+
+def test_same_input_same_estimate_bytes(sts, tmp_path):
+    """Run timings live in meta["timing"], which the saved log leaves out: two runs save identical files."""
+    a, b = run("smoother", sts), run("smoother", sts)
+    assert a.meta["timing"]["gtsam_s"] > 0
+    a.save(tmp_path / "a.npz")
+    b.save(tmp_path / "b.npz")
+    assert (tmp_path / "a.npz").read_bytes() == (tmp_path / "b.npz").read_bytes()

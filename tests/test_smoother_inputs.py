@@ -80,3 +80,44 @@ def test_missing_imu_transform_is_an_error_naming_the_frame(simulated):
         run(rec)
     log = run(rec, static_tf=["0.1 0 0.2 1.5707963 0 0 base_link imu_link"])
     assert len(log.states) == 347
+
+
+def _ate(log, rec):
+    from graphfuse.metrics import evaluate_states, truth_from_recording
+    return evaluate_states(log.states, truth_from_recording(rec.split_truth()[1])).ate.rmse
+
+
+@pytest.mark.parametrize("name", ["smoother", "smoother-fixed-lag", "smoother-batch"])
+def test_samples_beyond_physical_limits_are_dropped_and_named(simulated, name):
+    """Two 1000 m/s^2 accelerometer spikes, one 1e30 gyro sample, one 1e30 m/s odometry speed: each message is
+    dropped with a warning naming topic, message, field and value; the run matches the clean one (batch too,
+    which has no online estimate to reset from). Before: 3.5e13 m, a gtsam traceback, 1.5e28 m."""
+    from graphfuse.faults import outlier_spikes
+    rec = simulated("straight_turn_straight")
+    clean = _ate(registry.run_estimator(name, rec, registry.get(name).load_config(None)), rec)
+    bad = outlier_spikes(rec, "/imu/data", 0.05, 1e3, seed=1, field="linear_acceleration", axis=0)
+    imu, odom = bad["/imu/data"], bad["/wheel/odom"]
+    imu.data["angular_velocity"] = imu["angular_velocity"].copy()
+    imu.data["angular_velocity"][1500, 2] = 1e30
+    odom.data["linear"] = odom["linear"].copy()
+    odom.data["linear"][800, 0] = 1e30
+    log = registry.run_estimator(name, bad, registry.get(name).load_config(None))
+    text = messages(log)
+    assert "2 messages with linear_acceleration beyond the physical limit 160 m/s^2 dropped" in text
+    assert "angular_velocity beyond the physical limit 35 rad/s dropped (first: message 1500" in text
+    assert "linear beyond the physical limit 10 m/s dropped (first: message 800" in text
+    assert np.all(np.isfinite(log.states.pose)) and log.meta["resets"] == 0
+    assert _ate(log, bad) < clean + 0.02
+
+
+def test_non_psd_twist_covariance_is_set_aside_not_believed(simulated):
+    """An off-diagonal vx-vy covariance of 1 (not a covariance: eigenvalue -1): the twist is fused with the
+    default sigmas and a warning says which messages and why (before: 1.7 m ATE, silent)."""
+    rec = simulated("straight_turn_straight")
+    bad = rec.copy()
+    c = bad["/wheel/odom"]["twist_covariance"].copy()
+    c[:, 0, 1] = c[:, 1, 0] = 1.0
+    bad["/wheel/odom"].data["twist_covariance"] = c
+    log = run(bad)
+    assert "not positive semi-definite (first: message 0" in messages(log)
+    assert _ate(log, bad) < 0.1

@@ -194,6 +194,71 @@ def test_ctrl_c_keeps_finished_jobs_and_leaves_no_partial_folder(tmp_path):
     assert res.skipped == len(finished) and len(res.ran) == 4 - len(finished) and not res.failed
 
 
+def _running(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"     # a zombie has exited
+    except OSError:
+        return False
+
+
+def _children(pid: int) -> list[int]:
+    """Every live descendant of `pid` (from /proc)."""
+    kids, frontier = [], [pid]
+    procs = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+                procs[int(d)] = (int(fields[1]), fields[0])        # parent pid, state
+            except OSError:
+                continue
+    while frontier:
+        p = frontier.pop()
+        for c, (ppid, state) in procs.items():
+            if ppid == p and state != "Z":
+                kids.append(c)
+                frontier.append(c)
+    return kids
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGHUP, 129)])
+def test_sigterm_and_sighup_stop_every_worker_and_leave_nothing_partial(tmp_path, sig, code):
+    """Before: SIGTERM or SIGHUP left the worker processes running for ever. Now the run unwinds as for Ctrl-C:
+    exit 128 + signal, one line, no worker left, no temporary folder, finished jobs kept."""
+    text = TINY.read_text().replace("../../scenarios/straight_turn_straight",
+                                    str(ROOT / "scenarios" / "straight_turn_straight.toml"))
+    text = text.replace('entry = "_dead_reckoning:DEAD_RECKONING"',
+                        'entry = "_dead_reckoning:DEAD_RECKONING"\noptions = { sleep_s = 3.0 }')
+    p = write_study(tmp_path, text, "study_tiny.toml")
+    results = tmp_path / "results"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "tests"), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen([sys.executable, "-m", "graphfuse", "run", str(p), "--results", str(results),
+                             "--no-report"], env=env, stderr=subprocess.PIPE, text=True)
+    out = results / "tiny"
+    deadline = time.monotonic() + 300          # a safety net against a hang, not a speed bound
+    while not list(out.rglob("metrics.json")) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the study finished before it could be stopped: " + proc.stderr.read()
+    workers = _children(proc.pid)
+    assert workers, "no worker processes seen"
+    # a second run of the same study while this one runs: refused, not interleaved
+    second = subprocess.run([sys.executable, "-m", "graphfuse", "run", str(p), "--results", str(results),
+                             "--no-report"], env=env, capture_output=True, text=True, timeout=300)
+    assert second.returncode == 2 and "another graphfuse run of this study is running" in second.stderr
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == code, err
+    assert f"stopped by {signal.Signals(sig).name}" in err and "Traceback" not in err
+    deadline = time.monotonic() + 30      # multiprocessing's resource tracker exits once its pipe closes
+    while any(_running(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    alive = [w for w in workers if _running(w)]
+    assert not alive, f"workers left running: {alive}"
+    assert not list(out.rglob(".*.tmp")), "a temporary folder was left"
+
+
 # --------------------------------------------------------------------------------------------- the baseline
 SUBSET_ESTIMATORS = ("ekf", "ekf+bias", "smoother", "amcl")
 IMU_FUSING = ("ekf", "ekf+bias", "smoother")      # the IMU faults' effects are asserted on these

@@ -97,8 +97,17 @@ class AmclNode:
         if (~keep).any():
             self.diag.add(int(t[0]), WARN, name, f"{int((~keep).sum())} odometry messages with repeated stamps ignored")
         order, t = order[keep], t[keep]
-        pos = odom["position"][order, :2]
+        q = odom["orientation"][order]
+        good = (np.isfinite(odom["position"][order, :2]).all(axis=1) & np.isfinite(q).all(axis=1)
+                & (np.abs(np.linalg.norm(np.where(np.isfinite(q), q, 0.0), axis=1) - 1.0) < 1e-2))
+        if not good.all():
+            i = int(np.flatnonzero(~good)[0])
+            self.diag.add(int(t[i]), WARN, name, f"{int((~good).sum())} odometry messages with a non-finite position "
+                          f"or an invalid orientation quaternion dropped (first: message {int(order[i])})")
+            order, t = order[good], t[good]
+        pos = odom["position"][order, :2].copy()
         yaw = np.unwrap(quat_to_rpy(odom["orientation"][order])[:, 2])
+        pos = self._without_jumps(t, pos, name)
         child = str(odom["child_frame_id"][0])
         frame = str(odom.frame_id[0])
         if frame != self.p.odom_frame_id:
@@ -113,6 +122,41 @@ class AmclNode:
             pos = pos + np.stack([c * off[0] - s * off[1], s * off[0] + c * off[1]], axis=1)
             yaw = yaw + off[2]
         return t, pos, yaw
+
+    def _without_jumps(self, t: np.ndarray, pos: np.ndarray, name: str) -> np.ndarray:
+        """Odometry faster than max_odom_speed between consecutive messages: a spike (the next message is back)
+        becomes the previous position; a lasting jump (a driver reset) is taken as no motion and the rest is
+        shifted. Both are said, naming the message and the jump."""
+        vmax = self.p.max_odom_speed
+        step = np.linalg.norm(np.diff(pos, axis=0), axis=1) / np.maximum(np.diff(t) * 1e-9, 1e-9)
+        if not np.any(step > vmax):
+            return pos                      # the usual case: nothing to look at message by message
+        out = pos.copy()
+        shift = np.zeros(2)
+        spikes, resets = [], []
+        for i in range(1, len(t)):
+            dt = max((t[i] - t[i - 1]) * 1e-9, 1e-9)
+            p = pos[i] + shift
+            if np.linalg.norm(p - out[i - 1]) / dt <= vmax:
+                out[i] = p
+                continue
+            back = i + 1 < len(t) and np.linalg.norm(pos[i + 1] + shift - out[i - 1]) / \
+                max((t[i + 1] - t[i - 1]) * 1e-9, 1e-9) <= vmax
+            if back:
+                spikes.append(i)
+                out[i] = out[i - 1]
+            else:
+                resets.append((i, float(np.linalg.norm(p - out[i - 1]))))
+                shift += out[i - 1] - p
+                out[i] = out[i - 1]
+        if spikes:
+            self.diag.add(int(t[spikes[0]]), WARN, name, f"{len(spikes)} odometry spikes faster than max_odom_speed "
+                          f"{vmax:g} m/s held at the previous position (first at t index {spikes[0]}, "
+                          f"position {np.round(pos[spikes[0]], 3).tolist()})")
+        for i, d in resets:
+            self.diag.add(int(t[i]), WARN, name, f"odometry jumps {d:.3g} m at one message and stays there (a reset "
+                          f"of the odometry?): taken as no motion")
+        return out
 
     def _initial(self, inputs: Recording, omap, free_idx, rng):
         p = self.p

@@ -73,6 +73,7 @@ class AmclParams:
     kld_bin_yaw: float = math.radians(10.0)
     cloud_snapshot_period: float = 1.0     # s between particle-cloud snapshots kept in the log (0: every update)
     cloud_snapshot_size: int = 200         # particles per snapshot (a systematic subsample)
+    max_odom_speed: float = 10.0           # m/s: an odometry jump faster than this is a spike (dropped) or a reset
     warnings: list = field(default_factory=list)
 
 
@@ -144,6 +145,8 @@ def _check(p: AmclParams, path: str) -> None:
         bad("resample_interval", "an integer >= 1")
     if p.cloud_snapshot_size < 1:
         bad("cloud_snapshot_size", "an integer >= 1")
+    if not (math.isfinite(p.max_odom_speed) and p.max_odom_speed > 0):
+        bad("max_odom_speed", "a finite speed > 0 (m/s)")
     if p.laser_model_type not in LASER_MODELS:
         hint = " (the beam model is not implemented)" if p.laser_model_type == "beam" else ""
         bad("laser_model_type", "one of " + ", ".join(repr(m) for m in LASER_MODELS) + hint)

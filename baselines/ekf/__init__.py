@@ -26,6 +26,10 @@ OPTIONS = {
     "gyro_bias_sigma0": "ekf+bias: prior sigma of each gyro-bias component, rad/s (> 0)",
     "gyro_bias_random_walk": "ekf+bias: gyro-bias random walk, rad/s/sqrt(s) (>= 0)",
     "record_gain": "keep every Kalman gain in the log (true/false)",
+    "max_position": "physical limit on a fused pose position, m (> 0; beyond it the message is skipped)",
+    "max_speed": "physical limit on a fused linear velocity, m/s (> 0)",
+    "max_angular_rate": "physical limit on a fused angular rate, rad/s (> 0)",
+    "max_acceleration": "physical limit on a fused linear acceleration, m/s^2 (> 0)",
 }
 
 

@@ -47,6 +47,12 @@ class EkfConfig:
     gyro_bias_sigma0: float = 0.05                      # rad/s, prior sigma of each gyro-bias component
     gyro_bias_random_walk: float = 1e-4                 # rad/s/sqrt(s)
     record_gain: bool = True
+    # Physical limits: a configured measurement beyond them is skipped with a diagnostic (no real rover or IMU
+    # reports it; one 1e30 sample would otherwise carry the state to 1e51 m).
+    max_position: float = 1e6                           # m, pose x y z
+    max_speed: float = 10.0                             # m/s, twist vx vy vz
+    max_angular_rate: float = 35.0                      # rad/s (2000 deg/s, a MEMS gyro's largest full scale)
+    max_acceleration: float = 160.0                     # m/s^2 (16 g full scale)
 
 
 @dataclass
@@ -124,8 +130,13 @@ class RosFilter:
         return np.stack([tfs[str(f)] for f in frames])
 
     def _bad(self, topic: Topic, part: str, mask: np.ndarray, reason: str) -> None:
-        for i in np.flatnonzero(mask):
+        """The first few skipped messages one by one, then one line with the count (not one per message)."""
+        idx = np.flatnonzero(mask)
+        for i in idx[:3]:
             self.diag.add(int(topic.stamp[i]), WARN, part, f"{topic.name}: message {i} skipped: {reason}")
+        if idx.size > 3:
+            self.diag.add(int(topic.stamp[idx[3]]), WARN, part, f"{topic.name}: {idx.size - 3} more messages "
+                          f"skipped ({idx.size} in all, up to message {idx[-1]}): {reason}")
 
     def _backwards(self, topic: Topic) -> np.ndarray:
         """Rows whose stamp is older than a stamp already received on the topic (robot_localization ignores them)."""
@@ -161,6 +172,16 @@ class RosFilter:
         neg = np.any(var < 0, 1)
         self._bad(topic, name, ok & neg, "negative variance")
         ok = ok & ~neg
+        for lo, hi, limit, what in ((0, 2, self.cfg.max_position, "position beyond max_position {:g} m"),
+                                    (6, 8, self.cfg.max_speed, "velocity beyond max_speed {:g} m/s"),
+                                    (9, 11, self.cfg.max_angular_rate, "angular rate beyond max_angular_rate {:g} rad/s"),
+                                    (12, 14, self.cfg.max_acceleration, "acceleration beyond max_acceleration {:g} m/s^2")):
+            cols = [i for i, r in enumerate(rows) if r in cfg_rows and lo <= r <= hi]
+            if cols:
+                with np.errstate(invalid="ignore"):
+                    over = ok & np.any(np.abs(z[:, cols]) > limit, 1)
+                self._bad(topic, name, over, what.format(limit))
+                ok = ok & ~over
         scale = self.cfg.imu_variance_scale if s.kind == "imu" else 1.0
         R *= scale
         for i, r in enumerate(rows):
@@ -192,9 +213,12 @@ class RosFilter:
         p = self.p
         m = len(topic)
         qok = _quat_ok(quat)
-        self._bad(topic, f"{s.name}_pose", ok & ~qok, "invalid (all-zero or non-finite) orientation quaternion")
-        ok = ok & qok
-        q = np.where(ok[:, None], quat, [0.0, 0.0, 0.0, 1.0])
+        if any(s.config[3:6]):       # orientation fused: a message without one cannot be used for it
+            self._bad(topic, f"{s.name}_pose", ok & ~qok, "invalid (all-zero or non-finite) orientation quaternion")
+            ok = ok & qok
+        # robot_localization ("Handle bad (empty) quaternions") substitutes the identity; with the orientation not
+        # fused, the position still is (drivers send an all-zero quaternion when they have no orientation)
+        q = np.where((ok & qok)[:, None], quat, [0.0, 0.0, 0.0, 1.0])
         T = np.zeros((m, 4, 4))
         T[:, :3, :3] = quat_to_matrix(q)
         T[:, :3, 3] = np.where(np.isfinite(position), position, 0.0)

@@ -56,3 +56,35 @@ def atomic_path(target: Path):
             os.replace(staged, target)
     finally:
         shutil.rmtree(tmpdir, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def atomic_set(*targets: Path):
+    """Stage several outputs (files or folders) that belong together, e.g. an estimate bag and its log; on
+    success all are renamed into place with SIGINT/SIGTERM/SIGHUP held back, so an interrupt leaves either the
+    old set or the new one, never a new bag beside an old log."""
+    import signal
+    targets = [Path(t) for t in targets]
+    with contextlib.ExitStack() as stack:
+        tmpdirs = []
+        for t in targets:
+            t.parent.mkdir(parents=True, exist_ok=True)
+            d = Path(tempfile.mkdtemp(prefix=f".{t.name}.", suffix=".tmp", dir=t.parent))
+            stack.callback(shutil.rmtree, d, ignore_errors=True)
+            tmpdirs.append(d)
+        staged = [d / t.name for d, t in zip(tmpdirs, targets)]
+        yield staged
+        for s in staged:
+            if not s.exists():
+                raise FileNotFoundError(f"nothing was written to {s}")
+        held = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+        try:
+            for s, t, d in zip(staged, targets, tmpdirs):
+                if s.is_dir():
+                    os.chmod(s, 0o777 & ~_umask())
+                if t.is_dir() and not t.is_symlink():
+                    os.replace(t, d / (t.name + ".old"))
+                os.replace(s, t)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)

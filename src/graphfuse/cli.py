@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
 
 from graphfuse.errors import GraphfuseError
 
@@ -25,6 +27,18 @@ def one_line(e: BaseException) -> str:
     return " ".join(str(e).split())
 
 
+class Terminated(BaseException):
+    """SIGTERM or SIGHUP: unwinds like Ctrl-C, so a study stops its workers and leaves no partial output."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated(signum)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="graphfuse", description="Simulate, check, fault, estimate and evaluate ground-rover state estimators (GTSAM smoother, robot_localization-style EKF, AMCL).")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -37,8 +51,17 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGHUP):
+            previous[sig] = signal.signal(sig, _raise_terminated)
     try:
         return int(args.func(args) or 0)
+    except Terminated as e:
+        name = signal.Signals(e.signum).name
+        print(f"graphfuse {args.command}: stopped by {name}; finished outputs were kept, nothing half-written",
+              file=sys.stderr)
+        return 128 + e.signum
     except GraphfuseError as e:
         print(f"graphfuse {args.command}: error: {one_line(e)}", file=sys.stderr)
         return e.exit_code
@@ -48,6 +71,9 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, MemoryError) as e:
         print(f"graphfuse {args.command}: error: {one_line(e)}", file=sys.stderr)
         return 2
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 if __name__ == "__main__":

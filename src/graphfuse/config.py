@@ -6,6 +6,7 @@ A schema is a dict of key -> Field (or a nested dict for a table, or [dict] for 
 """
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +31,7 @@ class Field:
     length: int | None = None    # for "vec"
     choices: tuple | None = None
     help: str = ""
+    finite: bool = True          # numbers must be finite (TOML accepts nan and inf; no bound check catches NaN)
 
 
 def F(default=_MISSING, **kw) -> Field:
@@ -89,6 +91,10 @@ def _check(value, f: Field, where: str):
     elif f.kind == "list":
         if not isinstance(value, list):
             bad("a list")
+    if f.kind == "float" and f.finite and not math.isfinite(value):
+        bad("a finite number")
+    if f.kind == "vec" and f.finite and not all(math.isfinite(v) for v in value):
+        bad("finite numbers")
     if f.kind in ("float", "int"):
         if f.min is not None and value < f.min:
             bad(f"a value >= {f.min}")

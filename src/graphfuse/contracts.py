@@ -30,6 +30,9 @@ TWIST_COV = "geometry_msgs/msg/TwistWithCovarianceStamped"
 
 LEVELS = ("ok", "warn", "error")
 GRAVITY = 9.80665
+# IMU mount check: the fit needs some forward acceleration (m/s^2 rms) and a clear correlation; beyond the
+# tolerance the mount yaw is flagged (a level mount error of 15 deg moves a 1 m/s^2 push 0.26 m/s^2 sideways)
+MOUNT_MIN_ACCEL, MOUNT_MIN_CORRELATION, MOUNT_YAW_TOLERANCE_DEG = 0.05, 0.6, 15.0
 # Odometry parents REP-105 allows for a robot's own odometry.
 WORLD_FRAMES = ("odom", "map", "world", "earth")
 # What each robot_localization sensor kind reads from its message type.
@@ -458,6 +461,7 @@ def check_recording(rec: Recording, rl_params=None, timeout_s: float = 0.5, max_
     _check_imu_physics(ctx)
     _check_yaw_rate_agreement(ctx)
     _check_wheel_speed_vs_imu(ctx)
+    _check_imu_mount(ctx)
     _check_tf_ownership(ctx)
     if rl_params is not None:
         _check_config(ctx, rl_params)
@@ -998,6 +1002,63 @@ def _check_wheel_speed_vs_imu(ctx: _Context) -> None:
                            f"{text}: wheel slip, or a wrong wheel radius/ticks", imu=imu.name,
                            intervals=[[ctx.bag_time(a * 1e9), ctx.bag_time(b * 1e9)] for a, b, _ in jumps],
                            worst=[w for _, _, w in jumps])
+
+
+def mount_yaw_fit(t_wheel: np.ndarray, v_wheel: np.ndarray, t_imu: np.ndarray, a_xy: np.ndarray,
+                  smooth_s: float = 0.5) -> tuple[float, float, float]:
+    """The rotation about the base z axis that best maps the IMU's horizontal acceleration (base frame, by the
+    static TF) onto the wheels' forward acceleration dv/dt: psi = atan2(sum a_w a_y, sum a_w a_x), with the
+    correlation of the rotated IMU signal and the wheels' and the RMS wheel acceleration the fit rests on.
+    A right mount gives psi ~ 0; a mount yaw wrong by d gives psi ~ d. Returns (psi, correlation, rms)."""
+    nan = (math.nan, math.nan, 0.0)
+    if len(t_wheel) < 20 or len(t_imu) < 20 or not (np.all(np.diff(t_wheel) > 0) and np.all(np.diff(t_imu) > 0)):
+        return nan
+    t0, t1 = max(t_wheel[0], t_imu[0]), min(t_wheel[-1], t_imu[-1])
+    dt = 0.02
+    if t1 - t0 < 10 * smooth_s:
+        return nan
+    grid = np.arange(t0, t1, dt)
+    ok = _near_samples(grid, t_wheel) & _near_samples(grid, t_imu)
+    a_w = np.gradient(_box(np.interp(grid, t_wheel, despike(v_wheel)), smooth_s, dt), dt)
+    ax = _box(np.interp(grid, t_imu, despike(a_xy[:, 0])), smooth_s, dt)
+    ay = _box(np.interp(grid, t_imu, despike(a_xy[:, 1])), smooth_s, dt)
+    ok &= np.isfinite(a_w) & np.isfinite(ax) & np.isfinite(ay)
+    if ok.sum() < 50:
+        return nan
+    a_w, ax, ay = a_w[ok], ax[ok] - np.median(ax[ok]), ay[ok] - np.median(ay[ok])   # medians: tilt and bias
+    psi = math.atan2(float(a_w @ ay), float(a_w @ ax))
+    rotated = math.cos(psi) * ax + math.sin(psi) * ay
+    den = float(np.linalg.norm(a_w) * np.linalg.norm(rotated))
+    corr = float(a_w @ rotated) / den if den > 0 else math.nan
+    return psi, corr, float(np.sqrt(np.mean(a_w ** 2)))
+
+
+def _check_imu_mount(ctx: _Context) -> None:
+    """The static TF's IMU mount against what the data show: the heading of the IMU's forward acceleration
+    (a yaw mount error is invisible to gravity and to the gyro's turn axis)."""
+    odom = ctx.wheel()
+    if odom is None:
+        return
+    for imu in ctx.imus:
+        acc, mounted = _imu_in_base(ctx, imu, "linear_acceleration")
+        if not mounted:
+            continue
+        v = odom.data["linear"][:, 0]
+        psi, corr, rms = mount_yaw_fit(odom.t, v, imu.t, acc[:, :2])
+        if not math.isfinite(psi) or rms < MOUNT_MIN_ACCEL or not corr >= MOUNT_MIN_CORRELATION:
+            ctx.report.add("ok", imu.name, "imu-mount", f"IMU mount yaw not checked: too little forward "
+                           f"acceleration to fit (rms {rms:.2f} m/s^2) or a poor fit (correlation {corr:.2f})")
+            continue
+        deg = math.degrees(psi)
+        values = dict(yaw_fit_deg=deg, correlation=corr, frame=str(imu.frame_id[0]))
+        if abs(deg) > MOUNT_YAW_TOLERANCE_DEG:
+            ctx.report.add("warn", imu.name, "imu-mount", f"the IMU's forward acceleration points {deg:+.0f} deg "
+                           f"from {ctx.base}'s x axis through the static TF (fit to the wheel speed, correlation "
+                           f"{corr:.2f}): the mount yaw of {imu.frame_id[0]} is probably wrong; turning its "
+                           f"rotation by {-deg:+.0f} deg about {ctx.base}'s z would fit", **values)
+        else:
+            ctx.report.add("ok", imu.name, "imu-mount", f"IMU forward acceleration agrees with the mount "
+                           f"({deg:+.1f} deg, correlation {corr:.2f})", **values)
 
 
 def _check_yaw_rate_agreement(ctx: _Context) -> None:

@@ -164,8 +164,9 @@ class EstimateLog:
             for name in table.__dataclass_fields__:
                 if getattr(table, name) is not None:     # optional columns (InnovationTable.K) may be absent
                     arrays[f"{prefix}.{name}"] = getattr(table, name)
+        # meta["timing"] (wall-clock figures) is not part of the estimate: the same input saves the same bytes
         header = {"estimator": self.estimator, "frame": self.frame, "base_frame": self.base_frame,
-                  "meta": self.meta}
+                  "meta": {k: v for k, v in self.meta.items() if k != "timing"}}
         arrays["header"] = np.array(json.dumps(header, sort_keys=True))
         buf = io.BytesIO()
         np.savez_compressed(buf, **arrays)

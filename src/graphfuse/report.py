@@ -341,8 +341,9 @@ def _section(results_dir: str, scen: str, fault: str, seed, rows: list[dict], ca
     return "\n".join(parts)
 
 
-def _section_star(args) -> str:
-    return _section(*args)
+def _section_star(args) -> tuple[int, str]:
+    i, task = args
+    return i, _section(*task)
 
 
 def build_report(results_dir: str | Path, progress=None, workers: int = 1) -> str:
@@ -368,13 +369,19 @@ def build_report(results_dir: str | Path, progress=None, workers: int = 1) -> st
              for (scen, fault, seed), rows in groups.items()]
     sections = []
     if workers > 1 and len(tasks) > 1:
-        import concurrent.futures as cf
-        import multiprocessing
-        with cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            for i, sec in enumerate(pool.map(_section_star, tasks)):
-                sections.append(sec)
+        from graphfuse.study import LocalExecutor      # the study's workers: quiet on Ctrl-C, stopped on a signal
+        executor = LocalExecutor(workers)
+        done: dict[int, str] = {}
+        try:
+            for i, sec in executor.map_unordered(_section_star, list(enumerate(tasks))):
+                done[i] = sec
                 if progress:
-                    progress(i + 1, len(tasks))
+                    progress(len(done), len(tasks))
+        except BaseException:
+            executor.stop()
+            raise
+        executor.close()
+        sections = [done[i] for i in range(len(tasks))]
     else:
         for i, t in enumerate(tasks):
             sections.append(_section(*t))

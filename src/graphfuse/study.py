@@ -662,6 +662,31 @@ class RunResult:
     wall_s: float = 0.0
 
 
+@contextlib.contextmanager
+def study_lock(results_dir: Path):
+    """One run of a study at a time: a second one refuses (it would delete the first one's staging folders as
+    stale). The lock is the OS's (flock): a killed run releases it."""
+    import fcntl
+    results_dir.mkdir(parents=True, exist_ok=True)
+    path = results_dir / ".lock"
+    with open(path, "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            who = f.read().strip() or "another process"
+            raise GraphfuseError(f"{results_dir}: another graphfuse run of this study is running ({who}); wait for it "
+                                 f"to finish or stop it") from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"pid {os.getpid()}")
+        f.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def remove_stale_temporaries(results_dir: Path) -> list[Path]:
     """Temporary folders an earlier, killed run left (atomic_path's '.<name>.*.tmp')."""
     found = [p for p in results_dir.rglob(".*.tmp") if p.is_dir()] if results_dir.is_dir() else []

@@ -21,7 +21,38 @@ def add_parser(subparsers) -> None:
     p.add_argument("--static-tf-file", help="a file of such lines ('#' starts a comment)")
     p.add_argument("-o", "--output", required=True, help="output bag path (rosbag2 MCAP folder); the log goes "
                                                           "to the same name with .npz")
+    p.add_argument("--force", action="store_true", help="replace an existing output that is not a previous "
+                                                        "estimate bag (never the input)")
     p.set_defaults(func=run)
+
+
+class NoEstimate(GraphfuseError):
+    exit_code = 3           # ran, but no usable estimate remains
+
+
+def _is_estimate_bag(path: Path) -> bool:
+    """A rosbag2 folder that holds /odometry/filtered: what an earlier `graphfuse estimate` wrote."""
+    meta = path / "metadata.yaml"
+    return path.is_dir() and meta.is_file() and "/odometry/filtered" in meta.read_text(errors="replace")
+
+
+def check_output(out: Path, npz: Path, bag: Path, force: bool) -> None:
+    """Outputs never destroy: not the input (or inside it, or around it), never through a symlink, never a FIFO
+    or device, and an existing output only when it is a previous estimate bag (or with --force)."""
+    src = bag.resolve()
+    for target in (out, npz):
+        if target.is_symlink():
+            raise GraphfuseError(f"{target}: is a symbolic link; graphfuse does not write through links")
+        if target.exists() and not (target.is_dir() or target.is_file()):
+            raise GraphfuseError(f"{target}: is not a regular file or folder (a FIFO or device?); not written")
+        r = target.resolve()
+        if r == src or src in r.parents or r in src.parents:
+            raise GraphfuseError(f"{target}: is the input bag {bag} (or contains it): choose another output")
+    if out.exists() and not force and not _is_estimate_bag(out):
+        raise GraphfuseError(f"{out}: exists and is not a previous estimate bag; not replaced (use --force to "
+                             f"replace it)")
+    if npz.exists() and not force and npz.is_dir():
+        raise GraphfuseError(f"{npz}: exists and is a folder; not replaced (use --force)")
 
 
 def _static_tf_lines(args) -> list[str]:
@@ -41,9 +72,13 @@ def _static_tf_lines(args) -> list[str]:
 
 def run(args) -> int:
     from graphfuse import registry
+    from graphfuse.atomic import atomic_set
     from graphfuse.io.bag import read_bag
     from graphfuse.io.estimate_bag import write_estimate_bag
 
+    out = Path(args.output)
+    npz = out.with_suffix(".npz") if out.suffix else out.parent / (out.name + ".npz")
+    check_output(out, npz, Path(args.bag), args.force)
     estimator = registry.get(args.estimator)
     config = estimator.load_config(args.config, static_tf=_static_tf_lines(args))
     recording = read_bag(args.bag)
@@ -60,11 +95,14 @@ def run(args) -> int:
     log = registry.run_estimator(args.estimator, recording, config)
     for note in log.meta.get("notes", []):        # e.g. the smoother's choice of topics
         print(f"{args.estimator}: {note}", file=sys.stderr)
-    out = Path(args.output)
+    if len(log.states) == 0:
+        first = next((m for lvl, m in zip(log.diagnostics.level, log.diagnostics.message) if lvl >= 2), "")
+        raise NoEstimate(f"{args.estimator} produced no state from {args.bag}; nothing written"
+                         + (f" (first error: {first})" if first else ""))
     inputs, _ = recording.split_truth()
-    write_estimate_bag(log, out, inputs)
-    npz = out.with_suffix(".npz") if out.suffix else out.parent / (out.name + ".npz")
-    log.save(npz)
+    with atomic_set(out, npz) as (staged_bag, staged_npz):     # the bag and its log land together or not at all
+        write_estimate_bag(log, staged_bag, inputs)
+        log.save(staged_npz)
     errors = int(np.sum(log.diagnostics.level >= 2))
     warns = int(np.sum(log.diagnostics.level == 1))
     print(f"{args.estimator}: {len(log.states)} states, {len(log.innovations)} innovations "

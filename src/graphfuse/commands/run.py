@@ -37,12 +37,19 @@ def resolve_study(arg: str | None) -> Path:
 
 
 def run(args) -> int:
-    from graphfuse import report, study, summary
+    from graphfuse import study
 
     if args.workers is not None and args.workers < 1:
         raise GraphfuseError(f"--workers: expected an integer >= 1, found {args.workers}")
     st = study.load_study(resolve_study(args.study))
     plan = study.plan_study(st, args.results)
+    with study.study_lock(plan.results_dir):
+        return _run_locked(args, st, plan)
+
+
+def _run_locked(args, st, plan) -> int:
+    from graphfuse import report, study, summary
+
     for note in plan.notes:
         print(f"note: {note}", file=sys.stderr)
     study.write_plan(plan)

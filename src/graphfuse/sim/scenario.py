@@ -61,7 +61,8 @@ SCHEMA = {
     "name": S(),
     "description": S(""),
     "seed": I(0, min=0),
-    "start_time": F(1_700_000_000.0, min=1.0, help="bag clock at t=0, seconds"),
+    "start_time": F(1_700_000_000.0, min=1.0, max=4e9, help="bag clock at t=0, seconds (bounded so that "
+                                                             "nanosecond stamps fit int64)"),
     "world": {
         "walls": L([], help="[[x1, y1, x2, y2], ...] line segments"),
         "polygons": L([], help="[[[x, y], ...], ...] closed polygons"),

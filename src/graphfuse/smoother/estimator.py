@@ -40,6 +40,7 @@ from graphfuse.recording import Recording
 from graphfuse.rl_params import load_rl_params
 from graphfuse.smoother import factors, health
 from graphfuse.smoother.backends import BACKENDS, latency_summary
+from graphfuse.config import load_toml
 from graphfuse.smoother.config import load_smoother_config
 from graphfuse.smoother.inputs import detect_topics, imu_stream, wheel_stream
 from graphfuse.smoother.scan import KeyframeScans, LoopClosure, ScanMatch, planar
@@ -406,10 +407,11 @@ class RoverSmoother:
                                                   f"reset from: the solution is reported as it is)")
         smoothed_table = smoothed.build()
         online = self.states.build() if self.backend.online else smoothed_table
+        # run timings are kept apart from the estimate (EstimateLog.save leaves them out: same input, same bytes)
+        timing = {"wall_s": time.perf_counter() - self.wall0, "gtsam_s": self.gtsam_s,
+                  "update_s": float(sum(self.update_s)), "update_latency_ms": latency_summary(self.update_s)}
         meta = {"solver": cfg["solver"]["kind"], "keyframes": self.n_kf, "odom_topic": self.odom_name,
-                "imu_topic": self.imu_name, "wall_s": time.perf_counter() - self.wall0, "gtsam_s": self.gtsam_s,
-                "update_s": float(sum(self.update_s)), "config": cfg.get("_path"),
-                "update_latency_ms": latency_summary(self.update_s),
+                "imu_topic": self.imu_name, "config": cfg.get("_path"), "timing": timing,
                 "imu_noise_density": [self.imu.gyro_density, self.imu.acc_density] if self.imu else None,
                 "online_is_causal": self.backend.online, "notes": self.notes,
                 "selection": cfg.get("_selection_source", self.sel.source),
@@ -420,9 +422,11 @@ class RoverSmoother:
                 "orientation_factors": self.orientation.used if self.orientation else 0}
         if self.scans is not None:
             meta["scan"] = {**self.scan_source.stats, "topic": self.scans.name, "matches": self.scans.n_matches,
-                            "match_s": self.scans.match_s, "keyframes_without_scan": self.scans.n_missing,
+                            "keyframes_without_scan": self.scans.n_missing,
                             "extra_iterations": cfg["loop_closure"]["extra_iterations"]}
             meta["closures"] = self.loop.closures if self.loop else []
+            timing["scan_match_s"] = self.scans.match_s
+            timing["closure_update_s"] = self.loop.update_s if self.loop else []
         return EstimateLog(self.name, self.wheel.frame if self.wheel else "odom", self.base, online,
                            self.innov.build(), self.dlog.build(), smoothed_table, meta)
 
@@ -441,13 +445,17 @@ class SmootherEstimator:
         self.name, self.solver, self.defaults = name, solver, dict(defaults or {})
 
     def load_config(self, path: str | None = None, static_tf=(), **options):
-        options.setdefault("solver.kind", self.solver)
         for key, value in self.defaults.items():       # e.g. smoother-scan: scan + loop closure on
             options.setdefault(key, value)
         yaml_path = None
         if path is not None and str(path).lower().endswith((".yaml", ".yml")):
             yaml_path, path = str(path), None
-        cfg = load_smoother_config(path, **options)
+        cfg = load_smoother_config(path, **options)     # validates [solver] kind like every other key
+        asked = options.get("solver.kind", (load_toml(path).get("solver") or {}).get("kind") if path else None)
+        if asked is not None and asked != self.solver:
+            raise GraphfuseError(f"{path or 'options'}: solver.kind: the estimator '{self.name}' is the "
+                                 f"{self.solver} solver, found '{asked}' (run the estimator of that solver instead)")
+        cfg["solver"]["kind"] = self.solver
         if not yaml_path and cfg["sensors"]["robot_localization"]:
             from pathlib import Path
             yaml_path = str(Path(path).parent / cfg["sensors"]["robot_localization"]) if path else \

@@ -67,6 +67,32 @@ def _finite_rows(*arrays) -> np.ndarray:
     return ok
 
 
+def _within_limits(topic, name: str, diag: list, checks) -> np.ndarray:
+    """Messages whose field stays within its declared physical limit (sensor full scale, vehicle speed);
+    the others are dropped with one diagnostic per field naming the first message, its value and the limit."""
+    keep = np.ones(len(topic), bool)
+    for field, values, limit, unit in checks:
+        with np.errstate(invalid="ignore"):
+            over = np.any(np.abs(values) > limit, axis=1)
+        if over.any():
+            i = int(np.flatnonzero(over)[0])
+            diag.append((int(topic.stamp[i]), WARN, name,
+                         f"{int(over.sum())} messages with {field} beyond the physical limit {limit:g} {unit} dropped "
+                         f"(first: message {i}, {field} = {np.asarray(values[i]).round(3).tolist()})"))
+            keep &= ~over
+    return keep
+
+
+def _not_psd(cov: np.ndarray) -> np.ndarray:
+    """Per message: a symmetric-part eigenvalue below -1e-9 times the largest, or an asymmetric matrix."""
+    sym = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    with np.errstate(invalid="ignore"):
+        ev = np.linalg.eigvalsh(np.where(np.isfinite(sym), sym, 0.0))
+        scale = np.maximum(np.abs(ev).max(axis=1), 1e-300)
+        asym = np.abs(cov - np.swapaxes(cov, 1, 2)).max(axis=(1, 2)) > 1e-9 * scale
+    return (ev[:, 0] < -1e-9 * scale) | asym
+
+
 def _stamp_order(stamp, name, diag) -> np.ndarray:
     if np.any(np.diff(stamp) < 0):
         n = int(np.sum(np.diff(stamp) < 0))
@@ -117,13 +143,22 @@ def wheel_stream(rec: Recording, name: str, cfg: dict, t0: int, diag: list) -> W
     ok = _finite_rows(twist, cov)
     if not ok.all():
         diag.append((int(topic.stamp[0]), WARN, name, f"{int((~ok).sum())} messages with NaN/inf dropped"))
+    ok &= _within_limits(topic, name, diag, (("linear", twist[:, :2], cfg["max_speed"], "m/s"),
+                                             ("angular.z", twist[:, 2:], cfg["max_yaw_rate"], "rad/s")))
     diag_cov = np.diagonal(cov, axis1=1, axis2=2)
     bad_cov = ok & (np.any(diag_cov <= 0, axis=1) | (cov[:, 0, 0] == -1))
+    not_psd = ok & ~bad_cov & _not_psd(cov)
+    if not_psd.any():      # a covariance that is not one: set the field aside, fuse the twist (as the peer does)
+        i = int(np.flatnonzero(not_psd)[0])
+        diag.append((int(topic.stamp[i]), WARN, name,
+                     f"{int(not_psd.sum())} messages with a twist covariance that is not positive semi-definite "
+                     f"(first: message {i}, vx/vy/wz block eigenvalues {np.round(np.linalg.eigvalsh(cov[i]), 6).tolist()}): "
+                     f"their twist is fused with sigmas {cfg['default_sigmas']} (vx vy wz)"))
     if bad_cov.any():
         diag.append((int(topic.stamp[0]), WARN, name,
                      f"{int(bad_cov.sum())} messages with missing/zero/negative twist covariance: "
                      f"using sigmas {cfg['default_sigmas']} (vx vy wz)"))
-        cov[bad_cov] = np.diag(np.square(cfg["default_sigmas"]))
+    cov[bad_cov | not_psd] = np.diag(np.square(cfg["default_sigmas"]))
     stamp = topic.stamp[ok]
     order = _stamp_order(stamp, name, diag)
     children = set(topic["child_frame_id"][ok].tolist())
@@ -147,6 +182,8 @@ def imu_stream(rec: Recording, name: str, cfg: dict, base_frame: str, tf: TfTree
     ok = _finite_rows(gyro, acc)
     if not ok.all():
         diag.append((int(topic.stamp[0]), WARN, name, f"{int((~ok).sum())} messages with NaN/inf dropped"))
+    ok &= _within_limits(topic, name, diag, (("angular_velocity", gyro, cfg["max_angular_rate"], "rad/s"),
+                                             ("linear_acceleration", acc, cfg["max_acceleration"], "m/s^2")))
     if not ok.any():
         diag.append((int(topic.stamp[0]), ERROR, name, "no usable IMU message: running without the IMU"))
         return None

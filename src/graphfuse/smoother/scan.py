@@ -209,6 +209,7 @@ class LoopClosure:
         self.min_gap = int(round(self.lc["min_interval"] * cfg["keyframes"]["rate"]))
         self.last_k = -10 ** 9
         self.closures: list[dict] = []
+        self.update_s: list[float] = []     # per accepted closure: update + refinements + check (timing only)
 
     def after_update(self, k: int, t_kf: float) -> None:
         scans = self.scans
@@ -257,7 +258,8 @@ class LoopClosure:
         for i in self.scans.pose2:             # old keyframes moved: the next gate uses where they are now
             self.scans.pose2[i] = traj[i - backend.k0]
         entry = {"t": sm.stamp_ns(t_kf), "j": j, "k": k, "kind": kind, "accepted": True, "removed": bool(removed),
-                 "chi2_after": c2, "reason": why, "update_s": time.perf_counter() - t_up}
+                 "chi2_after": c2, "reason": why}
+        self.update_s.append(time.perf_counter() - t_up)
         if before is not None:
             ts = [sm.stamp_ns(sm.keyframe_time(i)) for i in range(backend.k0, k + 1)]
             entry["before"] = [[t, *p] for t, p in zip(ts, before.tolist())]

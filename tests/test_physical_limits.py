@@ -1,0 +1,96 @@
+"""Every estimator guards its own state: a measurement beyond a declared physical limit, or without a usable
+field, is set aside with a diagnostic naming topic, message and field; the rest is fused; nothing absurd or
+non-finite is ever logged. The examples are the audit's (issue 12)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import scenario_path
+
+from baselines.amcl import AMCL
+from baselines.ekf import EKF
+from graphfuse import registry
+from graphfuse.metrics import evaluate_states, truth_from_recording
+from graphfuse.sim import load_scenario, simulate
+
+CONFIGS = Path(__file__).resolve().parents[1] / "baselines" / "ekf" / "configs"
+
+
+@pytest.fixture(scope="module")
+def sts():
+    return simulate(load_scenario(scenario_path("straight_turn_straight")))
+
+
+def _with(rec, topic, field, index, column, value):
+    out = rec.copy()
+    arr = out[topic][field].copy()
+    arr[index, column] = value
+    out[topic].data[field] = arr
+    return out
+
+
+def _ate(log, rec):
+    return evaluate_states(log.states, truth_from_recording(rec.split_truth()[1])).ate.rmse
+
+
+def _text(log):
+    return "\n".join(log.diagnostics.message)
+
+
+@pytest.mark.parametrize("name", ["ekf", "ekf+bias"])
+def test_ekf_skips_a_1e30_gyro_sample_and_a_1e30_speed(sts, name):
+    """Before: one gyro sample of 1e30 wrote 2e51 m (or NaN) with exit 0."""
+    clean = registry.run_estimator(name, sts, registry.get(name).load_config(None))
+    bad = _with(_with(sts, "/imu/data", "angular_velocity", 1500, 2, 1e30), "/wheel/odom", "linear", 800, 0, 1e30)
+    log = registry.run_estimator(name, bad, registry.get(name).load_config(None))
+    text = _text(log)
+    assert "/imu/data: message 1500 skipped: angular rate beyond max_angular_rate 35 rad/s" in text
+    assert "/wheel/odom: message 800 skipped: velocity beyond max_speed 10 m/s" in text
+    assert np.all(np.isfinite(log.states.pose)) and np.abs(log.states.pose[:, :3]).max() < 100
+    assert abs(_ate(log, bad) - _ate(clean, sts)) < 0.05
+
+
+def test_ekf_all_zero_odometry_quaternion_keeps_the_position(sts, tmp_path):
+    """Odometry whose quaternion is all zero (no orientation from the driver), the config fusing x and y only:
+    the position is still fused, as robot_localization substitutes the identity; no warning per message. With
+    the yaw fused, those messages are skipped, named once or a few times, not once each."""
+    bad = sts.copy()
+    q = bad["/wheel/odom"]["orientation"].copy()
+    q[:] = 0.0
+    bad["/wheel/odom"].data["orientation"] = q
+    text = (CONFIGS / "sim_rover.yaml").read_text()
+    xy = text.replace("odom0_config: [false, false, false,", "odom0_config: [true,  true,  false,")
+    (tmp_path / "xy.yaml").write_text(xy)
+    log = EKF.run(bad.split_truth()[0], EKF.load_config(str(tmp_path / "xy.yaml")))
+    assert "orientation quaternion" not in _text(log)
+    fused = log.innovations.variables[log.innovations.sensor == "/wheel/odom"]
+    assert sum("x" in str(v).split(",") for v in fused) > 1000                        # the position is fused
+    xyyaw = xy.replace("""odom0_config: [true,  true,  false,
+                      false, false, false,""", """odom0_config: [true,  true,  false,
+                      false, false, true,""")
+    assert xyyaw != xy
+    (tmp_path / "xyyaw.yaml").write_text(xyyaw)
+    log = EKF.run(bad.split_truth()[0], EKF.load_config(str(tmp_path / "xyyaw.yaml")))
+    lines = [m for m in log.diagnostics.message if "orientation quaternion" in m]
+    assert 1 <= len(lines) <= 4 and "more messages skipped" in lines[-1]
+
+
+def test_amcl_odometry_spike_nan_and_reset(sts):
+    """Odometry x = 1e30 in one message (before: states at 8.9e28 m), a NaN position (before: a NaN state), and a
+    lasting 50 m jump (a driver reset): held, dropped, taken as no motion; each said; the estimate stays sane."""
+    clean_log = AMCL.run(sts.split_truth()[0], AMCL.load_config(None))
+    spike = _with(sts, "/wheel/odom", "position", 800, 0, 1e30)
+    spike = _with(spike, "/wheel/odom", "position", 900, 1, np.nan)
+    odom = spike["/wheel/odom"]
+    pos = odom["position"].copy()
+    pos[1200:, 0] += 50.0
+    odom.data["position"] = pos
+    log = AMCL.run(spike.split_truth()[0], AMCL.load_config(None))
+    text = _text(log)
+    assert "1 odometry spikes faster than max_odom_speed 10 m/s" in text
+    assert "non-finite position or an invalid orientation quaternion dropped (first: message 900)" in text
+    assert "odometry jumps 50 m at one message and stays there" in text
+    assert np.all(np.isfinite(log.states.pose))
+    assert abs(_ate(log, spike) - _ate(clean_log, sts)) < 0.1
