@@ -51,13 +51,13 @@ def test_output_never_destroys_the_input_or_a_foreign_folder(tmp_path, capsys):
     write_bag(rec, bag)
     before = sorted(p.name for p in bag.iterdir())
     assert main(["estimate", "ekf", str(bag), "-o", str(bag)]) == 2
-    assert "is the input bag" in capsys.readouterr().err
+    assert "is an input" in capsys.readouterr().err
     assert sorted(p.name for p in bag.iterdir()) == before
     mine = tmp_path / "photos"
     mine.mkdir()
     (mine / "holiday.jpg").write_bytes(b"\xff\xd8")
     assert main(["estimate", "ekf", str(bag), "-o", str(mine)]) == 2
-    assert "not a previous estimate bag" in capsys.readouterr().err
+    assert "not an earlier output" in capsys.readouterr().err
     assert (mine / "holiday.jpg").exists()
     link = tmp_path / "link.mcap"
     link.symlink_to(mine)
@@ -104,3 +104,19 @@ def test_no_usable_estimate_exits_3_and_writes_nothing(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "produced no state" in err and "/nope is not in the input" in err
     assert not out.exists() and not (tmp_path / "out.npz").exists()
+
+
+def test_simulate_and_fault_outputs_never_destroy(tmp_path, capsys):
+    """`fault IN -o IN` and `simulate -o` onto a foreign folder are refused with one line; a bag is replaced."""
+    mine = tmp_path / "notes"
+    mine.mkdir()
+    (mine / "todo.txt").write_text("keep me")
+    assert main(["simulate", str(SCENARIO), "-o", str(mine)]) == 2
+    assert "not an earlier output" in capsys.readouterr().err and (mine / "todo.txt").exists()
+    bag = tmp_path / "a.mcap"
+    assert main(["simulate", str(SCENARIO), "-o", str(bag)]) == 0
+    assert main(["simulate", str(SCENARIO), "-o", str(bag)]) == 0             # a bag: replaced
+    before = sorted(p.name for p in bag.iterdir())
+    assert main(["fault", str(bag), "-o", str(bag), "--time-offset", "imu=+0.1"]) == 2
+    assert "is an input" in capsys.readouterr().err
+    assert sorted(p.name for p in bag.iterdir()) == before

@@ -68,3 +68,94 @@ def test_corrupted_messages_never_crash_or_log_non_finite_states(short, name, ed
     assert np.all(np.isfinite(log.states.pose)), f"{name}: non-finite state after {edits}"
     if log.smoothed is not None and len(log.smoothed):
         assert np.all(np.isfinite(log.smoothed.pose)), f"{name}: non-finite smoothed state after {edits}"
+
+
+# ------------------------------------------------------------------------------------------------ bags
+@pytest.fixture(scope="module")
+def ros1_bag_bytes(tmp_path_factory):
+    """The real test2.bag is a ROS 1 bag; a small rosbag2 MCAP one is written from the simulator."""
+    from graphfuse.io.bag import write_bag
+    rec = simulate(load_scenario(scenario_path("straight_turn_straight")))
+    end = rec.start_ns + 3 * 10**9
+    for name, t in list(rec.topics.items()):
+        if len(t) > 1 and name not in ("/tf_static", "/map"):
+            rec.topics[name] = t.select(t.stamp <= end)
+    del rec.topics["/map"]
+    out = tmp_path_factory.mktemp("bag") / "small.mcap"
+    write_bag(rec, out)
+    mcap = next(out.glob("*.mcap"))
+    return out, mcap.name, mcap.read_bytes(), (out / "metadata.yaml").read_bytes()
+
+
+@settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+@given(cut=st.floats(0.0, 1.0), flips=st.lists(st.tuples(st.floats(0.0, 1.0), st.integers(0, 255)), max_size=8),
+       meta_cut=st.sampled_from([None, 0.0, 0.5]))
+def test_truncated_or_corrupted_bags_give_one_line_or_a_recording(tmp_path_factory, ros1_bag_bytes, cut, flips,
+                                                                   meta_cut):
+    from graphfuse.io.bag import read_bag
+    src, name, data, meta = ros1_bag_bytes
+    d = tmp_path_factory.mktemp("bad") / "bad.mcap"
+    d.mkdir()
+    blob = bytearray(data[: max(1, int(len(data) * cut))] if cut < 1.0 else data)
+    for where, value in flips:
+        blob[int(where * (len(blob) - 1))] = value
+    (d / name).write_bytes(bytes(blob))
+    (d / "metadata.yaml").write_bytes(meta if meta_cut is None else meta[: int(len(meta) * meta_cut)])
+    try:
+        rec = read_bag(d)
+    except GraphfuseError as e:
+        assert "\n" not in str(e).strip()
+        return
+    for t in rec.topics.values():                 # what was read is consistent: one stamp per row
+        assert all(len(v) == len(t) for v in t.data.values())
+
+
+# ------------------------------------------------------------------------------------------------ configs
+toml_value = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**12, 10**12), st.booleans(),
+                       st.text(max_size=8), st.lists(st.floats(allow_nan=True), max_size=4))
+
+
+@settings(max_examples=60, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+@given(edits=st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 10**6), toml_value), min_size=1, max_size=4))
+def test_mutated_smoother_configs_load_or_fail_in_one_line(edits):
+    from graphfuse.config import ConfigError
+    from graphfuse.smoother.config import SCHEMA
+    tables = sorted(k for k, v in SCHEMA.items() if isinstance(v, dict))
+    options = {}
+    for ti, ki, value in edits:
+        table = tables[ti % len(tables)]
+        keys = sorted(SCHEMA[table])
+        options[f"{table}.{keys[ki % len(keys)]}"] = value
+    options.pop("sensors.robot_localization", None)      # a path: its own tests
+    options.pop("solver.kind", None)
+    try:
+        cfg = registry.get("smoother").load_config(None, **options)
+    except ConfigError as e:
+        assert "\n" not in str(e).strip() and "smoother config:" in str(e)
+        return
+    for key, value in options.items():                   # whatever was accepted is what was given, and finite
+        table, k = key.split(".")
+        got = cfg[table][k]
+        assert not (isinstance(got, float) and not np.isfinite(got))
+
+
+@settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+@given(edits=st.lists(st.tuples(st.sampled_from(["rover", "route", "sensors.wheel", "sensors.imu", "sensors.laser",
+                                                 "physics", ""]),
+                                st.integers(0, 10**6), toml_value), min_size=1, max_size=3))
+def test_mutated_scenarios_validate_or_fail_in_one_line(edits):
+    from graphfuse.config import ConfigError
+    from graphfuse.sim.scenario import SCHEMA
+    over: dict = {}
+    for path, ki, value in edits:
+        node, spec = over, SCHEMA
+        for part in [p for p in path.split(".") if p]:
+            node, spec = node.setdefault(part, {}), spec[part]
+        keys = sorted(k for k, v in spec.items() if not isinstance(v, (dict, list)))
+        node[keys[ki % len(keys)]] = value
+    try:
+        sc = load_scenario(scenario_path("straight_turn_straight"), overrides=over)
+    except ConfigError as e:
+        assert "\n" not in str(e).strip() and "straight_turn_straight.toml" in str(e)
+        return
+    assert isinstance(sc, dict)

@@ -46,8 +46,8 @@ def test_ekf_skips_a_1e30_gyro_sample_and_a_1e30_speed(sts, name):
     bad = _with(_with(sts, "/imu/data", "angular_velocity", 1500, 2, 1e30), "/wheel/odom", "linear", 800, 0, 1e30)
     log = registry.run_estimator(name, bad, registry.get(name).load_config(None))
     text = _text(log)
-    assert "/imu/data: message 1500 skipped: angular rate beyond max_angular_rate 35 rad/s" in text
-    assert "/wheel/odom: message 800 skipped: velocity beyond max_speed 10 m/s" in text
+    assert "/imu/data: message 1500 skipped: angular rate beyond the physical limit 35 rad/s" in text
+    assert "/wheel/odom: message 800 skipped: velocity beyond the physical limit 10 m/s" in text
     assert np.all(np.isfinite(log.states.pose)) and np.abs(log.states.pose[:, :3]).max() < 100
     assert abs(_ate(log, bad) - _ate(clean, sts)) < 0.05
 
@@ -94,3 +94,25 @@ def test_amcl_odometry_spike_nan_and_reset(sts):
     assert "odometry jumps 50 m at one message and stays there" in text
     assert np.all(np.isfinite(log.states.pose))
     assert abs(_ate(log, spike) - _ate(clean_log, sts)) < 0.1
+
+
+def test_ekf_state_check_never_logs_an_absurd_state(sts):
+    """With the input limits lifted (an option), a 1e30 gyro sample reaches the filter: the per-cycle state check
+    restores the last good state with an ERROR instead of logging 1e51 m."""
+    bad = _with(sts, "/imu/data", "angular_velocity", 1500, 2, 1e30)
+    log = EKF.run(bad.split_truth()[0], EKF.load_config(None, max_angular_rate=1e40))
+    assert any("restored the last good state" in m for lvl, m in zip(log.diagnostics.level, log.diagnostics.message)
+               if lvl == 2)
+    assert np.all(np.isfinite(log.states.pose)) and np.abs(log.states.pose[:, :3]).max() < 1e6
+
+
+def test_checker_reports_what_the_estimators_would_set_aside(sts):
+    """`graphfuse check` names the same messages and limits the estimators do, in the same words."""
+    from graphfuse.contracts import check_recording
+    bad = _with(_with(sts, "/imu/data", "angular_velocity", 1500, 2, 1e30), "/wheel/odom", "linear", 800, 0, 1e30)
+    found = [f for f in check_recording(bad).findings if f.code == "physical-limits"]
+    text = " | ".join(f.message for f in found)
+    assert all(f.level == "warn" for f in found)
+    assert "angular_velocity beyond the physical limit 35 rad/s" in text and "message 1500" in text
+    assert "linear beyond the physical limit 10 m/s" in text and "message 800" in text
+    assert not [f for f in check_recording(sts).findings if f.code == "physical-limits" and f.level != "ok"]

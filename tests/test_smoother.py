@@ -253,3 +253,17 @@ def test_same_input_same_estimate_bytes(sts, tmp_path):
     a.save(tmp_path / "a.npz")
     b.save(tmp_path / "b.npz")
     assert (tmp_path / "a.npz").read_bytes() == (tmp_path / "b.npz").read_bytes()
+
+
+def test_test2_with_10hz_odometry_still_ends_within_the_peer_tolerance(test2_bag, shared_data):
+    """The peer YAML's sensor_timeout (0.1 s) is one filter period, not a gap: with the odometry decimated to
+    10 Hz a per-message gap of 0.1 s would drop half the wheel intervals (measured 0.156 m from the target);
+    gaps count from 2.5 message periods instead, and the end stays within 0.1383 m (measured 0.041 m)."""
+    rec = read_bag(test2_bag)
+    odom = rec["/jackal_velocity_controller/odom"]
+    rec.topics[odom.name] = odom.select(np.arange(len(odom)) % 5 == 0)
+    cfg = registry.get("smoother").load_config(str(shared_data / "robot_localization" /
+                                                   "test_ekf_localization_node_bag2.yaml"))
+    log = registry.run_estimator("smoother", rec, cfg)
+    assert any("gaps are counted from 0.250 s" in n for n in log.meta["notes"])
+    assert np.linalg.norm(log.states.pose[-1, :3] - PEER_TARGET) < PEER_TOLERANCE

@@ -7,7 +7,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 import pytest
-from gtsam.symbol_shorthand import B, V, X
+from gtsam.symbol_shorthand import X
 
 from graphfuse.rl_params import parse_rl_params
 from graphfuse.smoother import factors, health

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from graphfuse.config import load_yaml
 from graphfuse.errors import GraphfuseError
+from graphfuse.limits import PHYSICAL
 
 DIFF_MODEL = "nav2_amcl::DifferentialMotionModel"
 LASER_MODELS = ("likelihood_field", "likelihood_field_prob")
@@ -73,7 +74,7 @@ class AmclParams:
     kld_bin_yaw: float = math.radians(10.0)
     cloud_snapshot_period: float = 1.0     # s between particle-cloud snapshots kept in the log (0: every update)
     cloud_snapshot_size: int = 200         # particles per snapshot (a systematic subsample)
-    max_odom_speed: float = 10.0           # m/s: an odometry jump faster than this is a spike (dropped) or a reset
+    max_odom_speed: float = PHYSICAL.max_speed  # m/s: an odometry jump faster than this is a spike or a reset
     warnings: list = field(default_factory=list)
 
 

@@ -28,6 +28,7 @@ from graphfuse.errors import GraphfuseError
 from graphfuse.estimate_log import (ERROR, OK, WARN, DiagnosticRecorder, EstimateLog, InnovationTable,
                                     StateTable)
 from graphfuse.io.messages import IMU, ODOM, POSE_COV, TWIST_COV
+from graphfuse.limits import PHYSICAL, beyond
 from graphfuse.recording import Recording, Topic
 from graphfuse.rl_params import KIND_VARIABLES, STATE_NAMES, RlParams, SensorParams
 from graphfuse.transforms import TfTree, matrix_to_rpy, quat_to_matrix, rpy_to_matrix
@@ -49,10 +50,10 @@ class EkfConfig:
     record_gain: bool = True
     # Physical limits: a configured measurement beyond them is skipped with a diagnostic (no real rover or IMU
     # reports it; one 1e30 sample would otherwise carry the state to 1e51 m).
-    max_position: float = 1e6                           # m, pose x y z
-    max_speed: float = 10.0                             # m/s, twist vx vy vz
-    max_angular_rate: float = 35.0                      # rad/s (2000 deg/s, a MEMS gyro's largest full scale)
-    max_acceleration: float = 160.0                     # m/s^2 (16 g full scale)
+    max_position: float = PHYSICAL.max_position         # m, pose x y z (graphfuse.limits: why these values)
+    max_speed: float = PHYSICAL.max_speed               # m/s, twist vx vy vz
+    max_angular_rate: float = PHYSICAL.max_angular_rate  # rad/s
+    max_acceleration: float = PHYSICAL.max_acceleration  # m/s^2
 
 
 @dataclass
@@ -172,15 +173,15 @@ class RosFilter:
         neg = np.any(var < 0, 1)
         self._bad(topic, name, ok & neg, "negative variance")
         ok = ok & ~neg
-        for lo, hi, limit, what in ((0, 2, self.cfg.max_position, "position beyond max_position {:g} m"),
-                                    (6, 8, self.cfg.max_speed, "velocity beyond max_speed {:g} m/s"),
-                                    (9, 11, self.cfg.max_angular_rate, "angular rate beyond max_angular_rate {:g} rad/s"),
-                                    (12, 14, self.cfg.max_acceleration, "acceleration beyond max_acceleration {:g} m/s^2")):
+        for lo, hi, limit, what, unit in ((0, 2, self.cfg.max_position, "position", "m"),
+                                          (6, 8, self.cfg.max_speed, "velocity", "m/s"),
+                                          (9, 11, self.cfg.max_angular_rate, "angular rate", "rad/s"),
+                                          (12, 14, self.cfg.max_acceleration, "acceleration", "m/s^2")):
             cols = [i for i, r in enumerate(rows) if r in cfg_rows and lo <= r <= hi]
             if cols:
                 with np.errstate(invalid="ignore"):
                     over = ok & np.any(np.abs(z[:, cols]) > limit, 1)
-                self._bad(topic, name, over, what.format(limit))
+                self._bad(topic, name, over, beyond(what, limit, unit))
                 ok = ok & ~over
         scale = self.cfg.imu_variance_scale if s.kind == "imu" else 1.0
         R *= scale
@@ -424,6 +425,7 @@ class RosFilter:
         initialized = False
         t_filter = None
         t_logged = None
+        n_bad = 0
         in_timeout = False
         lag_warned: set[int] = set()
         ev_cycle, ev_stamp, ev_part, ev_row = (c.tolist() for c in events.T)
@@ -478,6 +480,21 @@ class RosFilter:
                     predict(late * 1e-9)
                     t_filter = tc
                 if t_logged is None or t_filter > t_logged:
+                    x_now = ekf.x
+                    if not (np.isfinite(x_now).all() and np.abs(x_now[0:3]).max() <= cfg.max_position):
+                        # a state check per cycle: a non-finite or absurd state is never logged; the filter goes
+                        # back to the last logged one (its covariance inflated by the time since) and says so
+                        n_bad += 1
+                        if n_bad <= 3 or n_bad in (10, 100, 1000):
+                            self.diag.add(tc, ERROR, "filter", f"state not finite or beyond max_position "
+                                          f"{cfg.max_position:g} m at {t_filter * 1e-9:.3f} s: restored the last good "
+                                          f"state ({n_bad} so far)")
+                        if not st_t:
+                            continue
+                        ekf.x, ekf.P = st_x[len(st_t) - 1].copy(), st_P[len(st_t) - 1].copy()
+                        predict((t_filter - t_logged) * 1e-9)
+                        if not np.isfinite(ekf.x).all():
+                            continue
                     st_x[len(st_t)] = ekf.x
                     st_P[len(st_t)] = ekf.P
                     st_t.append(t_filter)

@@ -88,3 +88,28 @@ def atomic_set(*targets: Path):
                 os.replace(s, t)
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def is_rosbag2(path: Path) -> bool:
+    """A rosbag2 folder (what graphfuse writes for a bag)."""
+    return path.is_dir() and (path / "metadata.yaml").is_file()
+
+
+def guard_outputs(targets, inputs=(), force: bool = False, previous=is_rosbag2) -> None:
+    """Outputs never destroy: no target is an input (or inside or around one), none is a symlink, a FIFO or a
+    device, and an existing target is replaced only when `previous(target)` says it is an earlier output of the
+    same kind, or with `force`. Raises GraphfuseError naming the path."""
+    from graphfuse.errors import GraphfuseError
+    srcs = [Path(i).resolve() for i in inputs]
+    for target in map(Path, targets):
+        if target.is_symlink():
+            raise GraphfuseError(f"{target}: is a symbolic link; graphfuse does not write through links")
+        if target.exists() and not (target.is_dir() or target.is_file()):
+            raise GraphfuseError(f"{target}: is not a regular file or folder (a FIFO or device?); not written")
+        r = target.resolve()
+        for src in srcs:
+            if r == src or src in r.parents or r in src.parents:
+                raise GraphfuseError(f"{target}: is an input ({src}) or contains it: choose another output")
+        if target.exists() and not force and not previous(target) and not (target.is_file() and target.suffix == ".npz"):
+            raise GraphfuseError(f"{target}: exists and is not an earlier output of this command; not replaced (use "
+                                 f"--force to replace it)")

@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from graphfuse.limits import PHYSICAL, beyond
 from graphfuse.plain import to_plain
 from graphfuse.recording import TRUTH_PREFIX, Recording, Topic
 from graphfuse.transforms import TfTree, make_transform, quat_to_matrix, quat_to_rpy, wrap_angle
@@ -462,6 +463,7 @@ def check_recording(rec: Recording, rl_params=None, timeout_s: float = 0.5, max_
     _check_yaw_rate_agreement(ctx)
     _check_wheel_speed_vs_imu(ctx)
     _check_imu_mount(ctx)
+    _check_physical_limits(ctx)
     _check_tf_ownership(ctx)
     if rl_params is not None:
         _check_config(ctx, rl_params)
@@ -1031,6 +1033,23 @@ def mount_yaw_fit(t_wheel: np.ndarray, v_wheel: np.ndarray, t_imu: np.ndarray, a
     den = float(np.linalg.norm(a_w) * np.linalg.norm(rotated))
     corr = float(a_w @ rotated) / den if den > 0 else math.nan
     return psi, corr, float(np.sqrt(np.mean(a_w ** 2)))
+
+
+def _check_physical_limits(ctx: _Context) -> None:
+    """Messages beyond the physical limits (graphfuse.limits): what every estimator sets aside, said the same way."""
+    checks = [(t, "angular_velocity", PHYSICAL.max_angular_rate, "rad/s") for t in ctx.imus] + \
+             [(t, "linear_acceleration", PHYSICAL.max_acceleration, "m/s^2") for t in ctx.imus] + \
+             [(t, "linear", PHYSICAL.max_speed, "m/s") for t in ctx.odoms]
+    for topic, key, limit, unit in checks:
+        values = topic.data[key][:, :2] if key == "linear" else topic.data[key]
+        with np.errstate(invalid="ignore"):
+            over = np.flatnonzero(np.any(np.abs(values) > limit, axis=1))
+        if over.size:
+            i = int(over[0])
+            ctx.report.add("warn", topic.name, "physical-limits",
+                           f"{over.size} messages with {beyond(key, limit, unit)} (first: message {i}, {key} = "
+                           f"{np.asarray(values[i]).round(3).tolist()}): the estimators set them aside",
+                           field=key, limit=limit, count=int(over.size), first=i)
 
 
 def _check_imu_mount(ctx: _Context) -> None:

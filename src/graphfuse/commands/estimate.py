@@ -36,25 +36,6 @@ def _is_estimate_bag(path: Path) -> bool:
     return path.is_dir() and meta.is_file() and "/odometry/filtered" in meta.read_text(errors="replace")
 
 
-def check_output(out: Path, npz: Path, bag: Path, force: bool) -> None:
-    """Outputs never destroy: not the input (or inside it, or around it), never through a symlink, never a FIFO
-    or device, and an existing output only when it is a previous estimate bag (or with --force)."""
-    src = bag.resolve()
-    for target in (out, npz):
-        if target.is_symlink():
-            raise GraphfuseError(f"{target}: is a symbolic link; graphfuse does not write through links")
-        if target.exists() and not (target.is_dir() or target.is_file()):
-            raise GraphfuseError(f"{target}: is not a regular file or folder (a FIFO or device?); not written")
-        r = target.resolve()
-        if r == src or src in r.parents or r in src.parents:
-            raise GraphfuseError(f"{target}: is the input bag {bag} (or contains it): choose another output")
-    if out.exists() and not force and not _is_estimate_bag(out):
-        raise GraphfuseError(f"{out}: exists and is not a previous estimate bag; not replaced (use --force to "
-                             f"replace it)")
-    if npz.exists() and not force and npz.is_dir():
-        raise GraphfuseError(f"{npz}: exists and is a folder; not replaced (use --force)")
-
-
 def _static_tf_lines(args) -> list[str]:
     lines = list(args.static_tf)
     if args.static_tf_file:
@@ -72,13 +53,15 @@ def _static_tf_lines(args) -> list[str]:
 
 def run(args) -> int:
     from graphfuse import registry
-    from graphfuse.atomic import atomic_set
+    from graphfuse.atomic import atomic_set, guard_outputs
     from graphfuse.io.bag import read_bag
     from graphfuse.io.estimate_bag import write_estimate_bag
 
     out = Path(args.output)
     npz = out.with_suffix(".npz") if out.suffix else out.parent / (out.name + ".npz")
-    check_output(out, npz, Path(args.bag), args.force)
+    if npz.is_dir() and not args.force:
+        raise GraphfuseError(f"{npz}: exists and is a folder; not replaced (use --force)")
+    guard_outputs([out, npz], [args.bag], args.force, previous=_is_estimate_bag)
     estimator = registry.get(args.estimator)
     config = estimator.load_config(args.config, static_tf=_static_tf_lines(args))
     recording = read_bag(args.bag)

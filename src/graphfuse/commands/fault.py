@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
+from graphfuse.atomic import guard_outputs
 from graphfuse.errors import GraphfuseError
 from graphfuse.faults import FAULTS, parse_fault_option, parse_fault_spec
 from graphfuse.io.bag import read_bag, write_bag
@@ -49,6 +51,7 @@ def add_parser(sub) -> None:
     p.add_argument("--fault", action=_ordered(None), dest="faults", metavar="'KIND KEY=VALUE ...'",
                    help="any fault in the spec form, e.g. 'outliers topic=imu rate=2 size=1 seed=7'")
     p.add_argument("--seed", type=int, default=None, help="seed for random faults that do not name their own")
+    p.add_argument("--force", action="store_true", help="replace an existing output that is not a bag")
     p.set_defaults(func=run, faults=[])
 
 
@@ -60,6 +63,7 @@ def run(args) -> int:
         seed = None if args.seed is None else args.seed + k
         faults.append(parse_fault_spec(value, where="--fault", seed=seed) if kind is None
                       else parse_fault_option(kind, value, seed=seed))
+    guard_outputs([Path(args.output)], [args.input], args.force)
     rec = read_bag(args.input)
     for f in faults:
         rec = f.apply(rec)

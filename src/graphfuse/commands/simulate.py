@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
+from graphfuse.atomic import guard_outputs
 from graphfuse.io.bag import write_bag
 from graphfuse.progress import Progress
 from graphfuse.sim import load_scenario, simulate
@@ -13,10 +15,12 @@ def add_parser(sub) -> None:
     p.add_argument("scenario", help="scenario TOML file (see scenarios/)")
     p.add_argument("-o", "--output", required=True, help="output bag (a rosbag2 folder, e.g. out.mcap)")
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    p.add_argument("--force", action="store_true", help="replace an existing output that is not a bag")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    guard_outputs([Path(args.output)], [args.scenario], args.force)
     sc = load_scenario(args.scenario)
     rec = simulate(sc, seed=args.seed)
     bar = Progress(f"writing {args.output}", 1)

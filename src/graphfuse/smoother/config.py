@@ -7,6 +7,7 @@ YAML given directly as the config): see selection.py.
 from __future__ import annotations
 
 from graphfuse.config import B, F, I, S, V, load_toml, validate
+from graphfuse.limits import PHYSICAL
 
 SCHEMA = {
     "sensors": {
@@ -36,9 +37,9 @@ SCHEMA = {
         "accel_bias_random_walk": F(1e-3, min=1e-9, max=10.0, help="m/s^3/sqrt(Hz)"),
         "integration_sigma": F(1e-4, min=0.0, max=1.0),
         "gravity": F(9.81, min=0.0, max=30.0),
-        "max_angular_rate": F(35.0, min=0.1, max=1e4, help="rad/s: a gyro sample beyond it is dropped (2000 deg/s, "
+        "max_angular_rate": F(PHYSICAL.max_angular_rate, min=0.1, max=1e4, help="rad/s: a gyro sample beyond it is dropped (2000 deg/s, "
                                                            "a MEMS gyro's largest full scale)"),
-        "max_acceleration": F(160.0, min=1.0, max=1e5, help="m/s^2: an accelerometer sample beyond it is dropped "
+        "max_acceleration": F(PHYSICAL.max_acceleration, min=1.0, max=1e5, help="m/s^2: an accelerometer sample beyond it is dropped "
                                                             "(16 g full scale)"),
         "noise_from_data": B(True, help="use the spread measured in the data when it is over twice the message's "
                                         "sigma (vibration the driver does not report)"),
@@ -60,8 +61,8 @@ SCHEMA = {
         "robust_k": F(1.345, min=0.01, max=100.0, help="kernel width in sigmas"),
         "covariance_scale": F(1.0, min=1e-6, max=1e6),
         "default_sigmas": V(3, [0.05, 0.05, 0.05], min=1e-9, help="vx vy wz sigmas when messages carry no covariance"),
-        "max_speed": F(10.0, min=0.01, max=1e4, help="m/s: a twist beyond it (vx or vy) is dropped"),
-        "max_yaw_rate": F(10.0, min=0.01, max=1e4, help="rad/s: a twist whose wz is beyond it is dropped"),
+        "max_speed": F(PHYSICAL.max_speed, min=0.01, max=1e4, help="m/s: a twist beyond it (vx or vy) is dropped"),
+        "max_yaw_rate": F(PHYSICAL.max_yaw_rate, min=0.01, max=1e4, help="rad/s: a twist whose wz is beyond it is dropped"),
         "min_twist_sigmas": V(3, [0.0, 0.0, 0.0], min=0.0, help="vx vy wz: per-axis floor on the messages' twist "
                                                                "sigmas (a driver that claims too little; 0: none)"),
         "min_sigma_xy": F(1e-4, min=1e-9, max=1.0),

@@ -49,6 +49,7 @@ from graphfuse.smoother.sources import Ground, ImuOrientation, ImuPreintegration
 from graphfuse.transforms import body_to_world_pose_covariance, matrix_to_rpy, parse_static_tf
 
 GRAVITY_WINDOW_S = 2.0    # at most this long a still start is averaged for the initial roll/pitch
+GAP_PERIODS = 2.5         # a sensor gap is at least this many of its own message periods
 
 
 class StateCollector:
@@ -110,6 +111,15 @@ class RoverSmoother:
         self.wheel = wheel_stream(inputs, self.odom_name, wcfg, self.t0, diag) if self.odom_name else None
         self.base = self.sel.base_frame or (self.wheel.child if self.wheel else "base_link")
         self.imu = imu_stream(inputs, self.imu_name, icfg, self.base, tf, self.t0, diag) if self.imu_name else None
+        for stream, c, what in ((self.wheel, wcfg, "wheel"), (self.imu, icfg, "imu")):
+            # a gap is a gap only when it is longer than the sensor's own rhythm: robot_localization's
+            # sensor_timeout (one filter period) would split a 10 Hz odometry into pieces
+            if stream is not None and stream.t.size > 2:
+                rhythm = GAP_PERIODS * float(np.median(np.diff(stream.t)))
+                if rhythm > c["timeout"]:
+                    self.notes.append(f"{what} timeout {c['timeout']:g} s is shorter than {GAP_PERIODS:g} message "
+                                      f"periods of its topic: gaps are counted from {rhythm:.3f} s")
+                    c["timeout"] = rhythm
         if self.imu is not None and self.sel.imu is not None:
             if not self.sel.imu.accel:
                 self.imu.acc_density = 1e3            # not selected: the preintegration carries the gyro only
@@ -303,7 +313,7 @@ class RoverSmoother:
         return self.log()
 
     def first_keyframe(self) -> None:
-        cfg, pr, ic = self.cfg, self.cfg["prior"], self.cfg["imu"]
+        pr, ic = self.cfg["prior"], self.cfg["imu"]
         R0, how = self.initial_rotation()
         v0 = np.zeros(3)
         if self.wheel is not None:

@@ -22,6 +22,7 @@ import numpy as np
 
 from graphfuse.errors import GraphfuseError
 from graphfuse.estimate_log import ERROR, WARN
+from graphfuse.limits import beyond
 from graphfuse.recording import TRUTH_PREFIX, Recording
 from graphfuse.transforms import TfTree
 
@@ -77,7 +78,7 @@ def _within_limits(topic, name: str, diag: list, checks) -> np.ndarray:
         if over.any():
             i = int(np.flatnonzero(over)[0])
             diag.append((int(topic.stamp[i]), WARN, name,
-                         f"{int(over.sum())} messages with {field} beyond the physical limit {limit:g} {unit} dropped "
+                         f"{int(over.sum())} messages with {beyond(field, limit, unit)} dropped "
                          f"(first: message {i}, {field} = {np.asarray(values[i]).round(3).tolist()})"))
             keep &= ~over
     return keep
