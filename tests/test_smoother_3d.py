@@ -96,3 +96,18 @@ def test_per_axis_twist_floor_distrusts_an_overconfident_wheel_yaw_rate(skid):
     floored = evaluate_states(run("smoother", rec, **{"wheel.min_twist_sigmas": [0.0, 0.0, 0.3]}).smoothed, truth)
     assert abs(floored.heading.final) < 0.25 * abs(plain.heading.final)
     assert floored.ate_se2.rmse < 0.5 * plain.ate_se2.rmse
+
+
+def test_a_moving_start_on_a_slope_finds_its_tilt_from_gravity():
+    """No IMU orientation and no still start (the rover is already driving on the 6.7 deg cross slope): the start
+    is taken as level with a loose roll/pitch prior, and gravity in the preintegration corrects it within a second
+    (measured: roll error 0.19 deg at 1 s; with a tight 0.01 rad prior it was 2.5 deg, 3.5 deg at 10 s)."""
+    rec = simulate(load_scenario(scenario_path("ramps"), overrides={"route": {"initial_hold": 0.0}}))
+    truth = truth_from_recording(rec.split_truth()[1])
+    assert np.degrees(truth.pose[0, 3]) > 6.0
+    log = run("smoother", rec, **{"imu.orientation": "none"})
+    assert any("initial roll/pitch level" in m for m in log.diagnostics.message)
+    m = evaluate_states(log.states, truth)
+    t = (m.series["t"] - m.series["t"][0]) / 1e9
+    err = np.degrees(np.abs(m.series["err"][np.searchsorted(t, 1.0), 3:5]))
+    assert np.all(err < 1.0), err

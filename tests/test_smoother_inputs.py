@@ -121,3 +121,16 @@ def test_non_psd_twist_covariance_is_set_aside_not_believed(simulated):
     log = run(bad)
     assert "not positive semi-definite (first: message 0" in messages(log)
     assert _ate(log, bad) < 0.1
+
+
+def test_missing_covariance_takes_the_spread_the_data_show_when_larger(simulated):
+    """No accelerometer covariance in the messages and a vibrating vehicle (white noise of 1 m/s^2 per sample at
+    100 Hz): the smoother uses the measured spread (density ~0.1), not the optimistic default 0.05."""
+    rec = simulated("straight_turn_straight").copy()
+    imu = rec["/imu/data"]
+    rng = np.random.default_rng(4)
+    imu.data["linear_acceleration"] = imu["linear_acceleration"] + rng.normal(0.0, 1.0, imu["linear_acceleration"].shape)
+    imu.data["linear_acceleration_covariance"] = np.zeros_like(imu["linear_acceleration_covariance"])
+    log = run(rec)
+    assert log.meta["imu_noise_density"][1] == pytest.approx(0.1, rel=0.15)
+    assert "the spread the data show" in messages(log)

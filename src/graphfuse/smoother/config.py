@@ -108,7 +108,10 @@ SCHEMA = {
     "prior": {
         "position_sigma": F(1e-4, min=1e-9, max=1e3),
         "yaw_sigma": F(1e-4, min=1e-9, max=10.0),
-        "roll_pitch_sigma": F(0.01, min=1e-9, max=10.0),
+        "roll_pitch_sigma": F(0.01, min=1e-9, max=10.0, help="rad, when roll/pitch come from the IMU orientation "
+                                                             "or from gravity at rest"),
+        "unknown_tilt_sigma": F(0.1, min=1e-9, max=10.0, help="rad, when neither is available and the start is "
+                                                              "taken as level"),
         "velocity_sigma": F(0.05, min=1e-9, max=100.0),
     },
     "scan": {

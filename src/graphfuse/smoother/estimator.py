@@ -322,10 +322,14 @@ class RoverSmoother:
         absolute_yaw = (self.orientation is not None and "yaw" in self.sel.imu.orientation
                         and not self.sel.imu.differential)
         yaw_sigma = 1.0 if absolute_yaw else pr["yaw_sigma"]   # the IMU's yaw factors decide, not the prior
+        # a level guess is only a guess: a loose prior lets gravity in the preintegration set roll and pitch
+        # (when the accelerometer is fused; without it the level assumption is all there is)
+        gravity_seen = self.imu is not None and self.imu.acc_density < 1e3
+        rp = pr["unknown_tilt_sigma"] if how.startswith("level") and gravity_seen else pr["roll_pitch_sigma"]
         self.diagnose(self.t_start, OK, self.name, f"initial roll/pitch {how}: "
-                      f"{np.degrees(matrix_to_rpy(R0[None])[0][:2]).round(2).tolist()} deg")
+                      f"{np.degrees(matrix_to_rpy(R0[None])[0][:2]).round(2).tolist()} deg (sigma {rp:g} rad)")
         self.start_segment(0, gtsam.Pose3(gtsam.Rot3(R0), np.zeros(3)), v0, gtsam.imuBias.ConstantBias(),
-                           [pr["roll_pitch_sigma"], pr["roll_pitch_sigma"], yaw_sigma], pr["position_sigma"],
+                           [rp, rp, yaw_sigma], pr["position_sigma"],
                            pr["velocity_sigma"],
                            [ic["initial_accel_bias_sigma"]] * 3 + [ic["initial_gyro_bias_sigma"]] * 3)
         self.reload_newest(0)

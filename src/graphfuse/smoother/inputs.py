@@ -24,7 +24,7 @@ from graphfuse.errors import GraphfuseError
 from graphfuse.estimate_log import ERROR, WARN
 from graphfuse.limits import beyond
 from graphfuse.recording import TRUTH_PREFIX, Recording
-from graphfuse.transforms import TfTree
+from graphfuse.transforms import TfTree, quat_to_rpy
 
 ODOM, IMU = "nav_msgs/msg/Odometry", "sensor_msgs/msg/Imu"
 NOISE_RATIO = 2.0     # a measured spread this many times the message's sigma replaces it
@@ -114,9 +114,6 @@ class WheelStream:
     pose_cov: np.ndarray | None = None  # (N, 3, 3) over x y yaw
 
 
-def _yaw_of(q: np.ndarray) -> np.ndarray:
-    x, y, z, w = q.T
-    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 @dataclass
@@ -165,8 +162,9 @@ def wheel_stream(rec: Recording, name: str, cfg: dict, t0: int, diag: list) -> W
     children = set(topic["child_frame_id"][ok].tolist())
     tc = topic["twist_covariance"][ok][order]
     vz, vz_var = topic["linear"][ok][order, 2], tc[:, 2, 2] * cfg["covariance_scale"]
-    pose = np.concatenate([topic["position"][ok][order, :2], _yaw_of(topic["orientation"][ok][order])[:, None]],
-                          axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):    # an all-zero quaternion: NaN yaw, that pose unused
+        yaw = quat_to_rpy(topic["orientation"][ok][order])[:, 2]
+    pose = np.concatenate([topic["position"][ok][order, :2], yaw[:, None]], axis=1)
     pose_cov = topic["pose_covariance"][ok][order][:, [0, 1, 5]][:, :, [0, 1, 5]] * cfg["covariance_scale"]
     good = np.isfinite(pose).all(axis=1) & np.isfinite(pose_cov).all(axis=(1, 2))
     return WheelStream((stamp[order] - t0) * 1e-9, twist[ok][order], cov[ok][order],
@@ -206,12 +204,14 @@ def imu_stream(rec: Recording, name: str, cfg: dict, base_frame: str, tf: TfTree
         if configured > 0:
             return configured
         var = np.median(np.diagonal(cov, axis1=1, axis2=2), axis=0)
-        if np.any(cov[:, 0, 0] == -1) or np.any(var <= 0):
-            diag.append((int(topic.stamp[0]), WARN, name, f"{label} covariance missing or zero (REP-145): "
-                         f"using noise density {default}"))
-            return default
-        claimed = float(np.sqrt(np.max(var)))           # per-sample sigma; variance = density^2 * rate
         spread = measured_spread(t, values, cfg["noise_window"]) if cfg["noise_from_data"] else 0.0
+        if np.any(cov[:, 0, 0] == -1) or np.any(var <= 0):
+            used = max(default, spread / float(np.sqrt(rate)))     # the data's own spread when it is larger
+            diag.append((int(topic.stamp[0]), WARN, name, f"{label} covariance missing or zero (REP-145): "
+                         f"using noise density {used:.3g}" + (f" (the spread the data show; default {default})"
+                                                             if used > default else "")))
+            return used
+        claimed = float(np.sqrt(np.max(var)))           # per-sample sigma; variance = density^2 * rate
         if spread > NOISE_RATIO * claimed:
             diag.append((int(topic.stamp[0]), WARN, name,
                          f"{label} covariance in the messages (sigma {claimed:.3g} per sample) is below the spread "
