@@ -162,7 +162,9 @@ def test_dask_cluster_gives_the_same_metrics_as_the_local_pool(tiny, tmp_path):
         assert dask[fault] == local[fault]
 
 
-def test_ctrl_c_keeps_finished_jobs_and_leaves_no_partial_folder(tmp_path):
+def _slow_tiny_study_running(tmp_path):
+    """`graphfuse run` of the tiny study with 3 s jobs, in a subprocess, once its first job has finished:
+    (process, study file, results root, its output folder, the environment it runs in)."""
     text = TINY.read_text().replace("../../scenarios/straight_turn_straight",
                                     str(ROOT / "scenarios" / "straight_turn_straight.toml"))
     text = text.replace('entry = "_dead_reckoning:DEAD_RECKONING"',
@@ -177,6 +179,11 @@ def test_ctrl_c_keeps_finished_jobs_and_leaves_no_partial_folder(tmp_path):
     while not list(out.rglob("metrics.json")) and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
     assert proc.poll() is None, "the study finished before it could be interrupted: " + proc.stderr.read()
+    return proc, p, results, out, env
+
+
+def test_ctrl_c_keeps_finished_jobs_and_leaves_no_partial_folder(tmp_path):
+    proc, p, results, out, _env = _slow_tiny_study_running(tmp_path)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 130, err
@@ -227,20 +234,7 @@ def _children(pid: int) -> list[int]:
 def test_sigterm_and_sighup_stop_every_worker_and_leave_nothing_partial(tmp_path, sig, code):
     """Before: SIGTERM or SIGHUP left the worker processes running for ever. Now the run unwinds as for Ctrl-C:
     exit 128 + signal, one line, no worker left, no temporary folder, finished jobs kept."""
-    text = TINY.read_text().replace("../../scenarios/straight_turn_straight",
-                                    str(ROOT / "scenarios" / "straight_turn_straight.toml"))
-    text = text.replace('entry = "_dead_reckoning:DEAD_RECKONING"',
-                        'entry = "_dead_reckoning:DEAD_RECKONING"\noptions = { sleep_s = 3.0 }')
-    p = write_study(tmp_path, text, "study_tiny.toml")
-    results = tmp_path / "results"
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "tests"), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.Popen([sys.executable, "-m", "graphfuse", "run", str(p), "--results", str(results),
-                             "--no-report"], env=env, stderr=subprocess.PIPE, text=True)
-    out = results / "tiny"
-    deadline = time.monotonic() + 300          # a safety net against a hang, not a speed bound
-    while not list(out.rglob("metrics.json")) and proc.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert proc.poll() is None, "the study finished before it could be stopped: " + proc.stderr.read()
+    proc, p, results, out, env = _slow_tiny_study_running(tmp_path)
     workers = _children(proc.pid)
     assert workers, "no worker processes seen"
     # a second run of the same study while this one runs: refused, not interleaved
