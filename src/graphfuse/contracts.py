@@ -987,14 +987,20 @@ def speed_jumps(t_wheel: np.ndarray, v_wheel: np.ndarray, t_imu: np.ndarray, a_i
     return out
 
 
-def _check_wheel_speed_vs_imu(ctx: _Context) -> None:
+def _wheel_and_mounted_accels(ctx: _Context):
+    """(odometry, IMU, its acceleration in the base frame) for every IMU whose mount is known: without the
+    mount, forward is unknown."""
     odom = ctx.wheel()
     if odom is None:
         return
     for imu in ctx.imus:
         acc, mounted = _imu_in_base(ctx, imu, "linear_acceleration")
-        if not mounted:
-            continue        # without the mount, forward is unknown
+        if mounted:
+            yield odom, imu, acc
+
+
+def _check_wheel_speed_vs_imu(ctx: _Context) -> None:
+    for odom, imu, acc in _wheel_and_mounted_accels(ctx):
         v, t_v = odom.data["linear"][:, 0], odom.t - 0.5 * (float(np.median(np.diff(odom.t))) if len(odom) > 1 else 0)
         jumps = speed_jumps(t_v, v, imu.t, acc[:, 0])
         if jumps:
@@ -1055,13 +1061,7 @@ def _check_physical_limits(ctx: _Context) -> None:
 def _check_imu_mount(ctx: _Context) -> None:
     """The static TF's IMU mount against what the data show: the heading of the IMU's forward acceleration
     (a yaw mount error is invisible to gravity and to the gyro's turn axis)."""
-    odom = ctx.wheel()
-    if odom is None:
-        return
-    for imu in ctx.imus:
-        acc, mounted = _imu_in_base(ctx, imu, "linear_acceleration")
-        if not mounted:
-            continue
+    for odom, imu, acc in _wheel_and_mounted_accels(ctx):
         v = odom.data["linear"][:, 0]
         psi, corr, rms = mount_yaw_fit(odom.t, v, imu.t, acc[:, :2])
         if not math.isfinite(psi) or rms < MOUNT_MIN_ACCEL or not corr >= MOUNT_MIN_CORRELATION:

@@ -242,10 +242,10 @@ class Standstill:
                 votes.append(bool(np.all(np.hypot(tw[:, 0], tw[:, 1]) <= c["max_speed"])
                                   and np.all(np.abs(tw[:, 2]) <= c["max_yaw_rate"])))
         if self.imu is not None:
-            i = np.flatnonzero((self.imu.t > a) & (self.imu.t <= b))
-            if i.size >= 3:
-                votes.append(bool(np.max(np.std(self.imu.gyro[i], axis=0)) <= c["max_gyro_std"]
-                                  and np.max(np.std(self.imu.acc[i], axis=0)) <= c["max_accel_std"]))
+            lo, hi = np.searchsorted(self.imu.t, (a, b), side="right")      # samples in (a, b], no full scan
+            if hi - lo >= 3:
+                votes.append(bool(np.max(np.std(self.imu.gyro[lo:hi], axis=0)) <= c["max_gyro_std"]
+                                  and np.max(np.std(self.imu.acc[lo:hi], axis=0)) <= c["max_accel_std"]))
         return bool(votes) and all(votes)
 
     def step(self, s: Step) -> None:
