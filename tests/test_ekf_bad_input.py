@@ -32,7 +32,7 @@ def test_bad_messages_are_skipped_with_diagnostics(clean):
     text = _messages(log)
     assert "/wheel/odom: message 100 skipped: NaN" in text
     assert "/wheel/odom: message 200 skipped: negative variance" in text
-    assert "/imu/data: message 300 skipped: stamp older" in text
+    assert "/imu/data: message 300 skipped: header stamp older" in text
     assert "/imu/data: message 400 skipped: NaN or infinite" in text
     assert np.all(np.isfinite(log.states.pose)) and np.all(np.isfinite(log.states.pose_cov))
     good = EKF.run(clean, EKF.load_config(None))

@@ -4,10 +4,12 @@ GraphfuseError is a one-line error, anything else is a bug), and never a non-fin
 fixed number of examples, derandomized, on the first 20 s of a short scenario."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from conftest import scenario_path
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from graphfuse import registry
@@ -19,6 +21,7 @@ FIELDS = {
     "/imu/data": ["angular_velocity", "linear_acceleration", "orientation", "angular_velocity_covariance",
                   "linear_acceleration_covariance", "orientation_covariance"],
 }
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "baselines"
 VALUES = [np.nan, np.inf, -np.inf, 1e30, -1e30, 0.0, -1.0, 1e6]
 
 
@@ -159,3 +162,72 @@ def test_mutated_scenarios_validate_or_fail_in_one_line(edits):
         assert "\n" not in str(e).strip() and "straight_turn_straight.toml" in str(e)
         return
     assert isinstance(sc, dict)
+
+
+# ------------------------------------------------------------------------------------------------ static TF
+@pytest.mark.parametrize("name", ["ekf", "smoother", "amcl", "check"])
+@settings(max_examples=10, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+@given(edits=st.lists(st.tuples(st.integers(0, 1), st.booleans(), st.integers(0, 3), st.sampled_from(VALUES)),
+                      min_size=1, max_size=3))
+def test_corrupted_static_transforms_never_crash_or_log_non_finite_states(short, name, edits):
+    """NaN, inf, huge or zero entries in /tf_static's translations and rotations (a zero quaternion included)."""
+    rec = short.copy()
+    t = rec["/tf_static"]
+    for row, rotation, col, value in edits:
+        key = "rotation" if rotation else "translation"
+        arr = t.data[key].copy()
+        arr[row % len(t), col % arr.shape[1]] = value
+        t.data[key] = arr
+    try:
+        if name == "check":
+            from graphfuse.contracts import check_recording
+            report = check_recording(rec)
+            assert report.findings
+            return
+        log = registry.run_estimator(name, rec, registry.get(name).load_config(None))
+    except GraphfuseError as e:
+        assert "\n" not in str(e).strip()
+        return
+    assert np.all(np.isfinite(log.states.pose)), f"{name}: non-finite state after {edits}"
+
+
+# ------------------------------------------------------------------------------------------------ ROS YAML
+yaml_value = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**9, 10**9), st.booleans(),
+                       st.text(max_size=8), st.none(),
+                       st.lists(st.one_of(st.booleans(), st.floats(allow_nan=True)), max_size=16))
+
+
+def _mutated_yaml(path, edits, tmp_path):
+    """The parameter file with a few parameters given random values (some keys dropped, one unknown key added)."""
+    import yaml
+    doc = yaml.safe_load(path.read_text())
+    params = next(iter(doc.values()))["ros__parameters"]
+    keys = sorted(params)
+    for ki, value, drop in edits:
+        key = keys[ki % len(keys)]
+        if drop:
+            params.pop(key, None)
+        else:
+            params[key] = value
+    out = tmp_path / path.name
+    out.write_text(yaml.safe_dump(doc))
+    return out
+
+
+@pytest.mark.parametrize("name, config", [("ekf", CONFIG_DIR / "ekf" / "configs" / "sim_rover.yaml"),
+                                          ("amcl", CONFIG_DIR / "amcl" / "configs" / "sim_rover.yaml")])
+@settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+@given(edits=st.lists(st.tuples(st.integers(0, 10**6), yaml_value, st.booleans()), min_size=1, max_size=3))
+def test_mutated_ros_parameter_files_run_or_fail_in_one_line(short, tmp_path_factory, name, config, edits):
+    """robot_localization and nav2_amcl parameter files with wrong types, NaN, missing or odd values: a one-line
+    error naming the file, or a run whose states are finite."""
+    path = _mutated_yaml(config, edits, tmp_path_factory.mktemp("yaml"))
+    est = registry.get(name)
+    try:
+        log = registry.run_estimator(name, short, est.load_config(str(path)))
+    except GraphfuseError as e:
+        assert "\n" not in str(e).strip(), str(e)
+        event("one-line error")
+        return
+    event("ran")
+    assert np.all(np.isfinite(log.states.pose)), f"{name}: non-finite state after {edits}"

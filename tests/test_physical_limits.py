@@ -90,7 +90,7 @@ def test_amcl_odometry_spike_nan_and_reset(sts):
     log = AMCL.run(spike.split_truth()[0], AMCL.load_config(None))
     text = _text(log)
     assert "1 odometry spikes faster than max_odom_speed 10 m/s" in text
-    assert "non-finite position or an invalid orientation quaternion dropped (first: message 900)" in text
+    assert "odometry messages dropped: NaN or infinite value in the position" in text and "(first: message 900)" in text
     assert "odometry jumps 50 m at one message and stays there" in text
     assert np.all(np.isfinite(log.states.pose))
     assert abs(_ate(log, spike) - _ate(clean_log, sts)) < 0.1
@@ -116,3 +116,72 @@ def test_checker_reports_what_the_estimators_would_set_aside(sts):
     assert "angular_velocity beyond the physical limit 35 rad/s" in text and "message 1500" in text
     assert "linear beyond the physical limit 10 m/s" in text and "message 800" in text
     assert not [f for f in check_recording(sts).findings if f.code == "physical-limits" and f.level != "ok"]
+
+
+def test_amcl_state_check_never_logs_an_absurd_state(sts):
+    """With max_odom_speed lifted (an option), an odometry x of 1e30 reaches the particles: the per-step state
+    check restores the last good particle set with an ERROR instead of logging a state at 1e30 m."""
+    bad = _with(sts, "/wheel/odom", "position", 800, 0, 1e30)
+    log = AMCL.run(bad.split_truth()[0], AMCL.load_config(None, max_odom_speed=1e40))
+    errors = [m for lvl, m in zip(log.diagnostics.level, log.diagnostics.message) if lvl == 2]
+    assert any("restored the last good particle set" in m for m in errors), errors
+    assert np.all(np.isfinite(log.states.pose)) and np.abs(log.states.pose[:, :3]).max() < 1e3
+
+
+def test_a_broken_static_transform_stops_every_estimator_in_the_words_the_checker_uses(sts):
+    """Before: a NaN in /tf_static went into the smoother as a NaN lever arm and died in a RuntimeError. Now each
+    estimator stops with one line naming the message and frames, and `check` reports the same line as an error."""
+    from graphfuse.contracts import check_recording
+    from graphfuse.errors import GraphfuseError
+    bad = sts.copy()
+    tr = bad["/tf_static"]["translation"].copy()
+    tr[0, 1] = np.nan
+    bad["/tf_static"].data["translation"] = tr
+    found = [f for f in check_recording(bad).findings if f.code == "tf-static-broken"]
+    assert len(found) == 1 and found[0].level == "error"
+    assert "/tf_static message 0 (base_link -> imu_link): translation not finite" in found[0].message
+    for name in ("ekf", "smoother", "amcl"):
+        with pytest.raises(GraphfuseError) as e:
+            registry.run_estimator(name, bad, registry.get(name).load_config(None))
+        assert "/tf_static message 0 (base_link -> imu_link): translation not finite" in str(e.value)
+
+
+@pytest.mark.parametrize("kind", ["nonfinite", "negative-variance", "zero-quaternion", "stamps-backwards"])
+def test_check_and_the_estimators_name_a_set_aside_message_in_the_same_words(sts, tmp_path, kind):
+    """One phrase per reason (graphfuse.reasons): what `check` predicts is what the EKF, the smoother and AMCL say
+    when they set the message aside, each naming the message."""
+    from graphfuse import reasons
+    from graphfuse.contracts import check_recording
+    bad, ekf_cfg, expect = sts.copy(), None, ["ekf", "smoother"]
+    if kind == "nonfinite":
+        bad, phrase, i = _with(sts, "/wheel/odom", "linear", 800, 0, np.nan), reasons.NONFINITE, 800
+    elif kind == "negative-variance":
+        cov = bad["/imu/data"]["angular_velocity_covariance"].copy()
+        cov[1500, 2, 2] = -1.0
+        bad["/imu/data"].data["angular_velocity_covariance"] = cov
+        phrase, i = reasons.NEGATIVE_VARIANCE, 1500
+        expect = ["ekf"]               # the smoother fuses the gyro with the noise measured from the data
+    elif kind == "zero-quaternion":
+        q = bad["/wheel/odom"]["orientation"].copy()
+        q[700] = 0.0
+        bad["/wheel/odom"].data["orientation"] = q
+        phrase, i, expect = reasons.BAD_QUATERNION, 700, ["ekf", "amcl"]
+        text = (CONFIGS / "sim_rover.yaml").read_text().replace("""                      false, false, false,
+                      true,  true,  false,
+                      false, false, true,""", """                      false, false, true,
+                      true,  true,  false,
+                      false, false, true,""", 1)
+        (tmp_path / "yaw.yaml").write_text(text)
+        ekf_cfg = str(tmp_path / "yaw.yaml")          # the EKF fuses the odometry's yaw here
+    else:
+        t = bad["/wheel/odom"]
+        stamp = t.stamp.copy()
+        stamp[800] = stamp[799] - 10**6
+        t.stamp = stamp
+        phrase, i = reasons.STAMP_BACKWARDS, 800
+    said = [f.message for f in check_recording(bad).findings if f.level != "ok" and phrase in f.message]
+    assert said and f"first: message {i}" in said[0], said
+    for name in expect:
+        cfg = registry.get(name).load_config(ekf_cfg if name == "ekf" else None)
+        text = _text(registry.run_estimator(name, bad, cfg))
+        assert phrase in text and f"message {i}" in text, f"{name}: {text[:2000]}"

@@ -69,7 +69,7 @@ def test_nan_and_backwards_stamps_are_reported_not_fatal(simulated):
     imu.stamp[200], imu.stamp[201] = imu.stamp[201], imu.stamp[200]
     log = run(rec)
     text = messages(log)
-    assert "1 messages with NaN/inf dropped" in text and "go backwards" in text
+    assert "1 messages dropped: NaN or infinite value (first: message" in text and "stamps going backwards" in text
     assert np.all(np.isfinite(log.states.pose))
 
 

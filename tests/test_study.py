@@ -253,6 +253,29 @@ def test_sigterm_and_sighup_stop_every_worker_and_leave_nothing_partial(tmp_path
     assert not list(out.rglob(".*.tmp")), "a temporary folder was left"
 
 
+def test_kill_9_leaves_no_worker_running_and_the_next_run_finishes_the_study(tmp_path):
+    """kill -9 gives the run no chance to stop its workers: the kernel stops them (they would otherwise go on
+    writing into the results folder), and the next run removes the killed run's temporary folders, keeps its
+    finished jobs and does the rest."""
+    proc, p, results, out, env = _slow_tiny_study_running(tmp_path)
+    workers = _children(proc.pid)
+    assert workers, "no worker processes seen"
+    proc.kill()
+    proc.wait(timeout=300)
+    proc.stderr.close()
+    deadline = time.monotonic() + 30
+    while any(_running(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    alive = [w for w in workers if _running(w)]
+    assert not alive, f"workers left running after kill -9: {alive}"
+    finished = [d.parent for d in out.rglob("metrics.json")]
+    again = subprocess.run([sys.executable, "-m", "graphfuse", "run", str(p), "--results", str(results),
+                            "--no-report"], env=env, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr
+    assert not list(out.rglob(".*.tmp")), "a temporary folder was left"
+    assert len(list(out.rglob("metrics.json"))) == 4 and len(finished) >= 1
+
+
 # --------------------------------------------------------------------------------------------- the baseline
 SUBSET_ESTIMATORS = ("ekf", "ekf+bias", "smoother", "amcl")
 IMU_FUSING = ("ekf", "ekf+bias", "smoother")      # the IMU faults' effects are asserted on these

@@ -25,9 +25,18 @@ from baselines.amcl import filter as pf
 from baselines.amcl.map import OccupancyMap
 from baselines.amcl.params import AmclParams
 from graphfuse.errors import GraphfuseError
-from graphfuse.estimate_log import (OK, WARN, DiagnosticRecorder, EstimateLog, InnovationRecorder,
-                                    StateRecorder)
+from graphfuse.estimate_log import (
+    ERROR,
+    OK,
+    WARN,
+    DiagnosticRecorder,
+    EstimateLog,
+    InnovationRecorder,
+    StateRecorder,
+)
 from graphfuse.io.messages import ODOM, POSE_COV, SCAN
+from graphfuse.limits import PHYSICAL
+from graphfuse.reasons import BAD_QUATERNION, NONFINITE
 from graphfuse.recording import Recording, Topic
 from graphfuse.transforms import TfTree, matrix_to_rpy, quat_to_rpy
 
@@ -102,8 +111,8 @@ class AmclNode:
                 & (np.abs(np.linalg.norm(np.where(np.isfinite(q), q, 0.0), axis=1) - 1.0) < 1e-2))
         if not good.all():
             i = int(np.flatnonzero(~good)[0])
-            self.diag.add(int(t[i]), WARN, name, f"{int((~good).sum())} odometry messages with a non-finite position "
-                          f"or an invalid orientation quaternion dropped (first: message {int(order[i])})")
+            self.diag.add(int(t[i]), WARN, name, f"{int((~good).sum())} odometry messages dropped: {NONFINITE} in the "
+                          f"position or an {BAD_QUATERNION} (first: message {int(order[i])})")
             order, t = order[good], t[good]
         pos = odom["position"][order, :2].copy()
         yaw = np.unwrap(quat_to_rpy(odom["orientation"][order])[:, 2])
@@ -184,6 +193,12 @@ class AmclNode:
             f"initial pose ({mean[0]:.3f}, {mean[1]:.3f}, {mean[2]:.3f}) from {why}")
 
     # ---------------------------------------------------------------- replay
+    @staticmethod
+    def _state_ok(est: np.ndarray, pose_cov: np.ndarray, logw: np.ndarray) -> bool:
+        """The belief after a step is usable: finite pose, covariance and weights, inside max_position."""
+        return bool(np.isfinite(est).all() and np.isfinite(pose_cov).all() and np.isfinite(logw).any()
+                    and not np.isnan(logw).any() and np.hypot(est[0], est[1]) <= PHYSICAL.max_position)
+
     def run(self, inputs: Recording) -> EstimateLog:
         p = self.p
         rng = np.random.default_rng(p.random_seed)
@@ -218,6 +233,7 @@ class AmclNode:
         log_w_slow = log_w_fast = None
         last_snapshot = None
         skipped = 0
+        n_bad, good = 0, None
         order = np.argsort(scans.stamp, kind="stable")
         for i in order.tolist():
             ts = int(scans.stamp[i])
@@ -297,6 +313,18 @@ class AmclNode:
                 row["ess"] = pf.effective_sample_size(logw)
             T_map_base = T_map_odom @ _se2(*u_now)
             est = _xyyaw(T_map_base)
+            if not self._state_ok(est, pose_cov, logw):
+                # A non-finite or absurd belief is never written: go back to the last good particle set.
+                n_bad += 1
+                if n_bad <= 3 or n_bad in (10, 100, 1000):
+                    self.diag.add(ts, ERROR, "filter", f"state not finite or beyond max_position "
+                                  f"{PHYSICAL.max_position:g} m at {ts * 1e-9:.3f} s: restored the last good "
+                                  f"particle set ({n_bad} so far)")
+                if good is None:
+                    continue
+                X, logw, T_map_odom, pose_cov = (a.copy() for a in good)
+                continue
+            good = (X.copy(), logw.copy(), T_map_odom.copy(), pose_cov.copy())
             states.add(ts, [est[0], est[1], 0.0, 0.0, 0.0, est[2]], pose_cov)
             map_to_odom.append(np.round(_xyyaw(T_map_odom), 9).tolist())
             row["n_particles"] = int(X.shape[0])

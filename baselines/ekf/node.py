@@ -25,10 +25,23 @@ import numpy as np
 
 from baselines.ekf.filter import N_BASE, Ekf, MeasurementModel
 from graphfuse.errors import GraphfuseError
-from graphfuse.estimate_log import (ERROR, OK, WARN, DiagnosticRecorder, EstimateLog, InnovationTable,
-                                    StateTable)
+from graphfuse.estimate_log import (
+    ERROR,
+    OK,
+    WARN,
+    DiagnosticRecorder,
+    EstimateLog,
+    InnovationTable,
+    StateTable,
+)
 from graphfuse.io.messages import IMU, ODOM, POSE_COV, TWIST_COV
 from graphfuse.limits import PHYSICAL, beyond
+from graphfuse.reasons import (
+    BAD_QUATERNION,
+    NEGATIVE_VARIANCE,
+    NONFINITE,
+    STAMP_BACKWARDS,
+)
 from graphfuse.recording import Recording, Topic
 from graphfuse.rl_params import KIND_VARIABLES, STATE_NAMES, RlParams, SensorParams
 from graphfuse.transforms import TfTree, matrix_to_rpy, quat_to_matrix, rpy_to_matrix
@@ -168,10 +181,10 @@ class RosFilter:
         cfg_local = np.array([i for i, r in enumerate(rows) if r in cfg_rows])
         var = R[:, cfg_local, cfg_local]
         finite = np.all(np.isfinite(z[:, cfg_local]), 1) & np.all(np.isfinite(R[:, cfg_local][:, :, cfg_local]), (1, 2))
-        self._bad(topic, name, ok & ~finite, "NaN or infinite value or covariance")
+        self._bad(topic, name, ok & ~finite, f"{NONFINITE} in the value or its covariance")
         ok = ok & finite
         neg = np.any(var < 0, 1)
-        self._bad(topic, name, ok & neg, "negative variance")
+        self._bad(topic, name, ok & neg, NEGATIVE_VARIANCE)
         ok = ok & ~neg
         for lo, hi, limit, what, unit in ((0, 2, self.cfg.max_position, "position", "m"),
                                           (6, 8, self.cfg.max_speed, "velocity", "m/s"),
@@ -215,7 +228,7 @@ class RosFilter:
         m = len(topic)
         qok = _quat_ok(quat)
         if any(s.config[3:6]):       # orientation fused: a message without one cannot be used for it
-            self._bad(topic, f"{s.name}_pose", ok & ~qok, "invalid (all-zero or non-finite) orientation quaternion")
+            self._bad(topic, f"{s.name}_pose", ok & ~qok, BAD_QUATERNION)
             ok = ok & qok
         # robot_localization ("Handle bad (empty) quaternions") substitutes the identity; with the orientation not
         # fused, the position still is (drivers send an all-zero quaternion when they have no orientation)
@@ -254,8 +267,7 @@ class RosFilter:
             if len(topic) == 0:
                 continue
             ok = ~self._backwards(topic)
-            self._bad(topic, s.name, ~ok, "stamp older than a previous message on this topic (stamps going "
-                                          "backwards)")
+            self._bad(topic, s.name, ~ok, STAMP_BACKWARDS)
             d = topic.data
             if s.kind in ("odom", "pose") and any(s.config[0:6]):
                 T, C, pok = self._pose_block(topic, s, tree, d["position"], d["orientation"], d["pose_covariance"], ok)
@@ -318,7 +330,7 @@ class RosFilter:
             R_world_imu[use] = quat_to_matrix(d["orientation"][use])
         if any(s.config[3:6]):
             ook = ok & has_ori
-            self._bad(topic, f"{s.name}_pose", ook & ~qok, "invalid (all-zero or non-finite) orientation quaternion")
+            self._bad(topic, f"{s.name}_pose", ook & ~qok, BAD_QUATERNION)
             ook &= qok
             Rwb = R_world_imu @ np.swapaxes(Rb, 1, 2)              # R_world_base = R_world_imu R_imu_base
             zb = np.concatenate([np.zeros((m, 3)), matrix_to_rpy(Rwb)], 1)

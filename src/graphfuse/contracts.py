@@ -19,8 +19,20 @@ import numpy as np
 
 from graphfuse.limits import PHYSICAL, beyond
 from graphfuse.plain import to_plain
-from graphfuse.recording import TRUTH_PREFIX, Recording, Topic
-from graphfuse.transforms import TfTree, make_transform, quat_to_matrix, quat_to_rpy, wrap_angle
+from graphfuse.reasons import (
+    BAD_QUATERNION,
+    NEGATIVE_VARIANCE,
+    NONFINITE,
+    NOT_PSD,
+    STAMP_BACKWARDS,
+    first,
+)
+from graphfuse.recording import TRUTH_PREFIX, Recording, Topic, static_transform_problem
+from graphfuse.transforms import (
+    TfTree,
+    quat_to_rpy,
+    wrap_angle,
+)
 
 IMU = "sensor_msgs/msg/Imu"
 ODOM = "nav_msgs/msg/Odometry"
@@ -158,7 +170,10 @@ def covariance_stats(cov: np.ndarray) -> dict:
         return out
     diag = np.diagonal(c, axis1=1, axis2=2)
     out["zero"] = int(np.sum(np.all(c == 0.0, axis=(1, 2))))
-    out["negative"] = int(np.sum(np.any(diag < 0, axis=1)))
+    rows = np.flatnonzero(~unknown & finite)          # message index of each row of c
+    negative = np.any(diag < 0, axis=1)
+    out["negative"] = int(negative.sum())
+    out["first_negative"] = int(rows[np.argmax(negative)]) if negative.any() else None
     scale = np.maximum(np.max(np.abs(c), axis=(1, 2)), 1e-300)
     asym = np.max(np.abs(c - np.transpose(c, (0, 2, 1))), axis=(1, 2)) > 1e-9 * scale
     out["asymmetric"] = int(asym.sum())
@@ -514,16 +529,15 @@ def _most_common(items: list[str]) -> str | None:
 
 
 def _safe_static_tree(rec: Recording, report: CheckReport) -> TfTree:
-    tree = TfTree()
+    """The static tree without its broken transforms, each reported in the words the estimators stop with."""
     topic = rec.topics.get("/tf_static")
     if topic is None or topic.msgtype != TF:
-        return tree
-    for i in np.argsort(topic.stamp, kind="stable"):
-        q, tr = topic.data["rotation"][i], topic.data["translation"][i]
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(tr))) or np.linalg.norm(q) < 1e-9:
-            continue        # reported by the topic check; a broken transform must not break the tree
-        tree.add(str(topic.frame_id[i]), str(topic.data["child_frame_id"][i]), make_transform(tr, quat_to_matrix(q)))
-    return tree
+        return TfTree()
+    for i in range(len(topic)):
+        problem = static_transform_problem(topic, i)
+        if problem:
+            report.add("error", topic.name, "tf-static-broken", problem + ": every estimator stops on it")
+    return rec.static_tf(skip_broken=True)
 
 
 # ---- per topic ------------------------------------------------------------------------------------------
@@ -583,9 +597,9 @@ def _stamp_order_findings(ctx: _Context, topic: Topic, stats: dict) -> None:
         nonmono, dup = stats["non_monotonic"], stats["duplicates"]
     if nonmono:
         i = np.flatnonzero(np.diff(topic.stamp) < 0)
-        rep.add("warn", name, "non-monotonic", f"{nonmono} header stamps go backwards (first at "
-                f"{ctx.bag_time(topic.recv[i[0] + 1]) if i.size else 0:.3f} s); a filter drops or reorders them",
-                count=nonmono)
+        where = f"first: message {i[0] + 1} at {ctx.bag_time(topic.recv[i[0] + 1]):.3f} s" if i.size else "per pair"
+        rep.add("warn", name, "non-monotonic", f"{nonmono} messages with a {STAMP_BACKWARDS} ({where}); a filter "
+                f"drops or reorders them", count=nonmono)
     if dup:
         rep.add("warn", name, "duplicate-stamps", f"{dup} messages repeat the previous header stamp", count=dup)
     if stats["lag_ms_min"] is not None and stats["lag_ms_min"] < -1.0:
@@ -618,8 +632,9 @@ def _nonfinite(ctx: _Context, topic: Topic) -> None:
         bad = ~np.isfinite(a.reshape(a.shape[0], -1)).all(axis=1)
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
-            ctx.report.add("error", topic.name, "nonfinite", f"{int(bad.sum())} messages have NaN/inf in {key} "
-                           f"(first at {ctx.bag_time(topic.recv[i]):.3f} s)", field=key, count=int(bad.sum()))
+            ctx.report.add("error", topic.name, "nonfinite", f"{int(bad.sum())} messages with a {NONFINITE} in "
+                           f"{key} (first: message {i} at {ctx.bag_time(topic.recv[i]):.3f} s)", field=key,
+                           count=int(bad.sum()))
 
 
 def _in_tree(ctx: _Context, frame: str) -> bool:
@@ -684,13 +699,14 @@ def _check_covariance(ctx: _Context, topic: Topic, key: str) -> None:
         rep.add("warn", name, "cov-zero", f"{key}: {s['zero']}/{n} messages have an all-zero covariance (claims "
                 f"perfect certainty; robot_localization silently replaces it)", field=key, count=s["zero"])
     if s["negative"]:
-        rep.add("error", name, "cov-negative", f"{key}: {s['negative']} messages have a negative variance "
-                f"(not the REP-145 -1 marker)", field=key, count=s["negative"])
+        rep.add("error", name, "cov-negative", f"{key}: {s['negative']} messages with a {NEGATIVE_VARIANCE} "
+                f"(not the REP-145 -1 marker; first: message {s['first_negative']})", field=key,
+                count=s["negative"])
     if s["asymmetric"]:
         rep.add("error", name, "cov-asymmetric", f"{key}: {s['asymmetric']} messages are not symmetric", field=key,
                 count=s["asymmetric"])
     if s["not_psd"]:
-        rep.add("error", name, "cov-not-psd", f"{key}: {s['not_psd']} messages are not positive semi-definite",
+        rep.add("error", name, "cov-not-psd", f"{key}: {s['not_psd']} messages with a {NOT_PSD}",
                 field=key, count=s["not_psd"])
     if s["tiny"] > 0.5 * n:       # a dead-reckoned pose may start near zero; a typical message must not
         rep.add("warn", name, "cov-tiny", f"{key}: {s['tiny']} messages have a variance below 1e-12 (implausibly "
@@ -705,10 +721,16 @@ def _check_covariance(ctx: _Context, topic: Topic, key: str) -> None:
 
 def _check_quaternions(ctx: _Context, topic: Topic, key: str) -> None:
     q = topic.data[key]
+    provided = np.ones(len(q), bool)
     if key == "orientation" and "orientation_covariance" in topic.data:
-        q = q[topic.data["orientation_covariance"][:, 0, 0] != -1.0]
+        provided = topic.data["orientation_covariance"][:, 0, 0] != -1.0
     norm = np.linalg.norm(q, axis=1)
-    bad = np.isfinite(norm) & (np.abs(norm - 1.0) > 1e-3)
+    zero = provided & np.isfinite(norm) & (norm < 1e-6)     # non-finite ones are the nonfinite rule's
+    if zero.any():
+        ctx.report.add("warn", topic.name, "quaternion-invalid", f"{key}: {int(zero.sum())} messages with an "
+                       f"{BAD_QUATERNION} ({first(zero)}): an estimator fusing it skips them", field=key,
+                       count=int(zero.sum()))
+    bad = provided & np.isfinite(norm) & ~zero & (np.abs(norm - 1.0) > 1e-3)
     if bad.any():
         ctx.report.add("error", topic.name, "quaternion", f"{key}: {int(bad.sum())} quaternions are not unit "
                        f"length (norm {float(norm[bad][0]):.4f})", field=key, count=int(bad.sum()))

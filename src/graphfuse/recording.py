@@ -26,6 +26,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from graphfuse.errors import GraphfuseError
+from graphfuse.limits import PHYSICAL, beyond
 from graphfuse.transforms import TfTree, make_transform, quat_to_matrix
 
 TRUTH_PREFIX = "/ground_truth/"
@@ -95,13 +97,19 @@ class Recording:
         ends = [int(t.recv.max()) for t in self.topics.values() if len(t)]
         return max(ends) if ends else 0
 
-    def static_tf(self) -> TfTree:
-        """The static TF tree from /tf_static (newest transform per parent/child pair)."""
+    def static_tf(self, skip_broken: bool = False) -> TfTree:
+        """The static TF tree from /tf_static (newest transform per parent/child pair). A broken transform (see
+        static_transform_problem) is an error naming it, or is left out with skip_broken (the checker reports it)."""
         tree = TfTree()
         topic = self.topics.get("/tf_static")
         if topic is None:
             return tree
         for i in np.argsort(topic.stamp, kind="stable"):
+            problem = static_transform_problem(topic, int(i))
+            if problem:
+                if skip_broken:
+                    continue
+                raise GraphfuseError(problem + ": a sensor cannot be placed on the robot with it")
             T = make_transform(topic["translation"][i], quat_to_matrix(topic["rotation"][i]))
             tree.add(str(topic.frame_id[i]), str(topic["child_frame_id"][i]), T)
         return tree
@@ -114,3 +122,17 @@ class Recording:
         truth = Recording({k: v for k, v in self.topics.items() if k.startswith(TRUTH_PREFIX)},
                           copy.deepcopy(self.metadata), [])
         return inputs, truth
+
+
+def static_transform_problem(topic: Topic, i: int) -> str:
+    """Why /tf_static message i is unusable ('' when it is fine): a non-finite or absurd translation, or a
+    rotation quaternion that is non-finite or zero (nothing to normalise)."""
+    tr, q = np.asarray(topic["translation"][i], float), np.asarray(topic["rotation"][i], float)
+    what = f"{topic.name} message {i} ({topic.frame_id[i]} -> {topic['child_frame_id'][i]})"
+    if not np.isfinite(tr).all():
+        return f"{what}: translation not finite {tr.tolist()}"
+    if np.linalg.norm(tr) > PHYSICAL.max_position:
+        return f"{what}: translation {beyond('', PHYSICAL.max_position, 'm').strip()}"
+    if not np.isfinite(q).all() or np.linalg.norm(q) < 1e-6:
+        return f"{what}: rotation quaternion {q.tolist()} is not a rotation"
+    return ""

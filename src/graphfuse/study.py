@@ -50,6 +50,7 @@ import multiprocessing
 import os
 import shutil
 import signal
+import threading
 import time
 import traceback
 from dataclasses import asdict, dataclass, field
@@ -588,8 +589,24 @@ def _worker_init() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     def _term(signum, frame):
+        # SystemExit unwinds the running job, but the pool's worker loop catches it and waits for the next job,
+        # which never comes when the parent was killed: a backstop ends the process once the job has unwound.
+        threading.Timer(10.0, os._exit, args=(143,)).start()
         raise SystemExit(143)
     signal.signal(signal.SIGTERM, _term)
+    _die_with_parent()
+
+
+def _die_with_parent() -> None:
+    """A worker whose parent is killed outright (kill -9 gives it no chance to stop them) gets SIGTERM from the
+    kernel (Linux prctl PR_SET_PDEATHSIG), so no orphan goes on writing into the results folder."""
+    import ctypes
+    parent = os.getppid()
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM, 0, 0, 0)              # PR_SET_PDEATHSIG = 1
+    if os.getppid() != parent:                               # the parent died before prctl took effect
+        raise SystemExit(143)
 
 
 class LocalExecutor:

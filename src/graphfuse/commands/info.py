@@ -29,7 +29,7 @@ def summarise(rec: Recording) -> dict:
         if "child_frame_id" in t.data:
             entry["child_frames"] = sorted(set(t["child_frame_id"].tolist()))
         topics.append(entry)
-    tf = rec.static_tf()
+    tf = rec.static_tf(skip_broken=True)          # info describes the bag; `check` names a broken transform
     return {"duration_s": round((rec.end_ns - rec.start_ns) / 1e9, 3), "start_ns": rec.start_ns,
             "topics": topics, "static_tf": [f"{p} -> {c}" for p, c in sorted(tf.edges)],
             "unused": rec.unused, "metadata": {k: v for k, v in rec.metadata.items() if k != "scenario"}}

@@ -23,6 +23,7 @@ import numpy as np
 from graphfuse.errors import GraphfuseError
 from graphfuse.estimate_log import ERROR, WARN
 from graphfuse.limits import beyond
+from graphfuse.reasons import NONFINITE, STAMP_BACKWARDS, first
 from graphfuse.recording import TRUTH_PREFIX, Recording
 from graphfuse.transforms import TfTree, quat_to_rpy
 
@@ -96,8 +97,9 @@ def _not_psd(cov: np.ndarray) -> np.ndarray:
 
 def _stamp_order(stamp, name, diag) -> np.ndarray:
     if np.any(np.diff(stamp) < 0):
-        n = int(np.sum(np.diff(stamp) < 0))
-        diag.append((int(stamp[0]), WARN, name, f"{n} header stamps go backwards: messages taken in stamp order"))
+        back = np.concatenate([[False], np.diff(stamp) < 0])
+        diag.append((int(stamp[0]), WARN, name, f"{int(back.sum())} messages with a {STAMP_BACKWARDS}: taken in "
+                                                f"stamp order ({first(back)})"))
     return np.argsort(stamp, kind="stable")
 
 
@@ -140,7 +142,8 @@ def wheel_stream(rec: Recording, name: str, cfg: dict, t0: int, diag: list) -> W
         d[...] = np.where(np.isfinite(d) & (d > 0) & (d != -1), np.maximum(d, floor), d)
     ok = _finite_rows(twist, cov)
     if not ok.all():
-        diag.append((int(topic.stamp[0]), WARN, name, f"{int((~ok).sum())} messages with NaN/inf dropped"))
+        diag.append((int(topic.stamp[0]), WARN, name, f"{int((~ok).sum())} messages dropped: {NONFINITE} "
+                                                       f"({first(~ok)})"))
     ok &= _within_limits(topic, name, diag, (("linear", twist[:, :2], cfg["max_speed"], "m/s"),
                                              ("angular.z", twist[:, 2:], cfg["max_yaw_rate"], "rad/s")))
     diag_cov = np.diagonal(cov, axis1=1, axis2=2)
@@ -180,7 +183,8 @@ def imu_stream(rec: Recording, name: str, cfg: dict, base_frame: str, tf: TfTree
     gyro, acc = topic["angular_velocity"], topic["linear_acceleration"]
     ok = _finite_rows(gyro, acc)
     if not ok.all():
-        diag.append((int(topic.stamp[0]), WARN, name, f"{int((~ok).sum())} messages with NaN/inf dropped"))
+        diag.append((int(topic.stamp[0]), WARN, name, f"{int((~ok).sum())} messages dropped: {NONFINITE} "
+                                                       f"({first(~ok)})"))
     ok &= _within_limits(topic, name, diag, (("angular_velocity", gyro, cfg["max_angular_rate"], "rad/s"),
                                              ("linear_acceleration", acc, cfg["max_acceleration"], "m/s^2")))
     if not ok.any():
