@@ -100,7 +100,7 @@ def test_bad_specs_name_what_is_wrong(spec, words):
 
 
 def test_unknown_topic_names_the_topics():
-    with pytest.raises(GraphfuseError, match=r"no topic '/nope'.*/imu/data"):
+    with pytest.raises(GraphfuseError, match=r"topic '/nope' is not in the bag.*/imu/data"):
         F.time_offset(_sts(), "/nope", 0.1)
 
 

@@ -373,3 +373,19 @@ def test_kidnapped_study_amcl_relocalises_and_dead_reckoning_cannot(tmp_path):
         assert not rows[name]["recovered"] and rows[name]["recovery_position_s"] is None, rows[name]
     m = json.loads((plan.results_dir / rows["amcl"]["dir"] / "metrics.json").read_text())
     assert m["fault_windows_s"] == [[40.0, 40.0]]          # the kidnap instant, from the scenario
+
+
+def test_a_renamed_metrics_field_fails_where_the_summary_declares_its_columns(monkeypatch):
+    """Before: renaming a metrics field silently blanked its summary column (the row read None). Now every column
+    is a typed path into the job record, checked on import: the rename fails there, naming path and field."""
+    from graphfuse import metrics
+    renamed = dataclasses.make_dataclass(
+        "Ate", [("rmse_m" if f.name == "rmse" else f.name, f.type, dataclasses.field(default=None))
+                for f in dataclasses.fields(metrics.Ate)])
+    renamed.__module__ = metrics.__name__          # its annotations resolve as the real one's do
+    monkeypatch.setattr(metrics, "Ate", renamed)
+    with pytest.raises(TypeError, match=r"'metrics.online.ate.rmse': Ate has no field 'rmse'"):
+        summary.declared_paths()
+    monkeypatch.undo()
+    numbers, _ = summary.declared_paths()
+    assert numbers["ate_m"] == ("metrics", "online", "ate", "rmse")

@@ -34,3 +34,29 @@ def test_estimators_never_see_truth(monkeypatch, simulated):
     assert "0.01" not in repr(seen.metadata)
     # The caller's recording is untouched.
     assert "/ground_truth/odom" in rec.topics
+
+
+def test_the_study_runs_estimators_through_the_one_truth_split(monkeypatch, tmp_path):
+    """The path that produces the committed results (study.run_job) goes through registry.run_estimator too:
+    the estimator gets the inputs without truth, and the job's metrics are still computed against truth."""
+    import json
+    from pathlib import Path
+
+    from graphfuse import study
+    tiny = Path(__file__).resolve().parent / "data" / "study_tiny.toml"
+    plan = study.plan_study(study.load_study(tiny), tmp_path)
+    study.make_bag(plan.bags[0])
+    calls = []
+    real = registry.run_estimator
+
+    def spying(est, recording, config):
+        calls.append(est)
+        return real(Spy(), recording, config)
+    monkeypatch.setattr(registry, "run_estimator", spying)
+    job = plan.jobs[0]
+    study.run_job(job)
+    assert len(calls) == 1
+    seen = Spy.seen
+    assert not any(n.startswith("/ground_truth/") for n in seen.topics) and "scenario" not in seen.metadata
+    rec = json.loads((Path(job.out_dir) / "metrics.json").read_text())
+    assert rec["status"] == "ok" and rec["metrics"]["online"]["association"]["n_truth"] > 0

@@ -17,6 +17,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from graphfuse.errors import GraphfuseError
+from graphfuse.io.messages import IMU, ODOM, POSE_COV, SCAN, TF, TWIST_COV
 from graphfuse.limits import PHYSICAL, beyond
 from graphfuse.plain import to_plain
 from graphfuse.reasons import (
@@ -28,18 +30,12 @@ from graphfuse.reasons import (
     first,
 )
 from graphfuse.recording import TRUTH_PREFIX, Recording, Topic, static_transform_problem
+from graphfuse.topics import candidates, resolve_topic
 from graphfuse.transforms import (
     TfTree,
     quat_to_rpy,
     wrap_angle,
 )
-
-IMU = "sensor_msgs/msg/Imu"
-ODOM = "nav_msgs/msg/Odometry"
-SCAN = "sensor_msgs/msg/LaserScan"
-TF = "tf2_msgs/msg/TFMessage"
-POSE_COV = "geometry_msgs/msg/PoseWithCovarianceStamped"
-TWIST_COV = "geometry_msgs/msg/TwistWithCovarianceStamped"
 
 LEVELS = ("ok", "warn", "error")
 GRAVITY = 9.80665
@@ -474,6 +470,7 @@ def check_recording(rec: Recording, rl_params=None, timeout_s: float = 0.5, max_
         _check_topic(ctx, topic)
     _check_tf_tree(ctx)
     _check_presence(ctx)
+    _report_resolved_topics(ctx)
     _check_imu_physics(ctx)
     _check_yaw_rate_agreement(ctx)
     _check_wheel_speed_vs_imu(ctx)
@@ -504,12 +501,17 @@ class _Context:
             self.dynamic_edges = {(str(p), str(c)) for p, c in zip(tf.frame_id, tf.data["child_frame_id"])}
 
     def wheel(self) -> Topic | None:
-        """The wheel odometry: the configured odom0 topic, else the Odometry input with the most messages."""
+        """The wheel odometry: the configured odom0 topic, else the one the estimators resolve (graphfuse.topics);
+        when that is ambiguous (an estimator without a config stops), the Odometry input with the most messages."""
         if self.rl is not None:
             for s in getattr(self.rl, "sensors", []):
                 if s.kind == "odom" and s.topic in self.inputs and self.inputs[s.topic].msgtype == ODOM:
                     return self.inputs[s.topic]
-        return max(self.odoms, key=len) if self.odoms else None
+        try:
+            name = resolve_topic(self.rec, "odom", where="check", option="a config", required=False)
+        except GraphfuseError:
+            return max(self.odoms, key=len)
+        return self.inputs[name] if name else None
 
     def bag_time(self, stamp_ns) -> float:
         return (float(stamp_ns) - self.origin) * 1e-9
@@ -826,6 +828,18 @@ def _check_tf_tree(ctx: _Context) -> None:
     if edges:
         rep.add("ok", "", "tf-tree", "TF edges: " + ", ".join(f"{p} -> {c}" for p, c in edges[:12]),
                 edges=[list(e) for e in edges])
+
+
+def _report_resolved_topics(ctx: _Context) -> None:
+    """The topics an estimator without a config would fuse, as the one resolver picks them."""
+    said = []
+    for role in ("odom", "imu", "scan"):
+        try:
+            said.append(f"{role} {resolve_topic(ctx.rec, role, where='check', option='a config', required=False)}")
+        except GraphfuseError:
+            said.append(f"{role} ambiguous ({', '.join(candidates(ctx.rec, role))}: an estimator needs a config "
+                        f"naming one)")
+    ctx.report.add("ok", "", "topics", "without a config the estimators use: " + "; ".join(said))
 
 
 def _check_tf_ownership(ctx: _Context) -> None:

@@ -33,47 +33,18 @@ import numpy as np
 
 from graphfuse.config import ConfigError, F, I, S, validate
 from graphfuse.errors import GraphfuseError
-from graphfuse.recording import TRUTH_PREFIX, Recording, Topic
+from graphfuse.io.messages import IMU, ODOM, SCAN, TF
+from graphfuse.recording import Recording, Topic
+from graphfuse.topics import resolve_topic
 from graphfuse.transforms import quat_from_rpy, quat_to_rpy, wrap_angle
-
-IMU = "sensor_msgs/msg/Imu"
-ODOM = "nav_msgs/msg/Odometry"
-SCAN = "sensor_msgs/msg/LaserScan"
-TF = "tf2_msgs/msg/TFMessage"
 
 AXES = {"x": 0, "y": 1, "z": 2}
 COVARIANCE_FIELDS = ("orientation_covariance", "angular_velocity_covariance", "linear_acceleration_covariance",
                      "pose_covariance", "twist_covariance")
 
 
-# ---------------------------------------------------------------------------------------------------------
-# Topic roles
-# ---------------------------------------------------------------------------------------------------------
-_ROLES = {"imu": (IMU,), "odom": (ODOM,), "wheel": (ODOM,), "scan": (SCAN,)}
-
-
-def resolve_topic(rec: Recording, name: str, where: str = "fault") -> str:
-    """The topic a fault names: an exact topic, the same without its leading '/', or a role (imu, odom, ...)."""
-    if name in rec.topics:
-        return name
-    if "/" + name in rec.topics:
-        return "/" + name
-    if name == "tf":
-        return "/tf"
-    if name in _ROLES:
-        found = [n for n, t in rec.topics.items() if t.msgtype in _ROLES[name] and not n.startswith(TRUTH_PREFIX)]
-        if len(found) == 1:
-            return found[0]
-        if not found:
-            raise GraphfuseError(f"{where}: topic '{name}': the bag has no {_ROLES[name][0]} input topic "
-                                 f"(topics: {', '.join(sorted(rec.topics)) or 'none'})")
-        raise GraphfuseError(f"{where}: topic '{name}' is ambiguous: {', '.join(sorted(found))}; give the topic name")
-    raise GraphfuseError(f"{where}: no topic '{name}' in the bag (topics: {', '.join(sorted(rec.topics)) or 'none'}; "
-                         f"roles: imu, odom, scan, tf)")
-
-
 def _topic(rec: Recording, name: str, kind: str, types: tuple[str, ...] | None = None) -> Topic:
-    topic = rec.topics[resolve_topic(rec, name, kind)]
+    topic = rec.topics[resolve_topic(rec, None, name, where=kind, option=f"topic={name}")]
     if types and topic.msgtype not in types:
         raise GraphfuseError(f"{kind}: topic {topic.name} is {topic.msgtype}; this fault needs {' or '.join(types)}")
     return topic

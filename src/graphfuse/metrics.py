@@ -429,7 +429,7 @@ class Coverage(_Record):
     x: dict = field(default_factory=dict)
     y: dict = field(default_factory=dict)
     yaw: dict = field(default_factory=dict)
-    mahalanobis: dict = field(default_factory=dict)
+    mahalanobis: dict[int, float] = field(default_factory=dict)
     expected: dict = field(default_factory=lambda: dict(SIGMA_MASS))
 
 
@@ -634,8 +634,8 @@ class BiasError(_Record):
     e = b_hat - b per axis; final error, its sigma sqrt(P_ii) and z = e/sigma at the last stamp; RMSE per axis
     over time; NEES e' P^-1 e with 3 dof."""
     n: int = 0
-    final_error: list = field(default_factory=list)
-    final_sigma: list = field(default_factory=list)
+    final_error: list[float] = field(default_factory=list)
+    final_sigma: list[float] = field(default_factory=list)
     final_z: list = field(default_factory=list)
     final_norm: float = math.nan
     rmse: list = field(default_factory=list)
@@ -671,7 +671,7 @@ class NisStats(_Record):
     accepted_fraction: float = math.nan
     mean: float = math.nan
     fraction_in_band: float = math.nan       # rows inside their per-sample band chi2_band(dim, 1)
-    by_dim: dict = field(default_factory=dict)   # dim -> Consistency
+    by_dim: dict[int, Consistency] = field(default_factory=dict)   # per measurement dimension
 
 
 def nis_stats(table: InnovationTable, confidence: float = 0.95) -> NisStats:
@@ -709,7 +709,7 @@ class InnovationStats(_Record):
     std_normalized: float = math.nan
     mean_band: float = math.nan              # 1.96/sqrt(n)
     mean_in_band: bool | None = None
-    autocorrelation: list = field(default_factory=list)     # rho(1..L)
+    autocorrelation: list[float] = field(default_factory=list)     # rho(1..L)
     whiteness_band: float = math.nan         # 1.96/sqrt(n)
     fraction_lags_outside: float = math.nan
     max_abs_autocorrelation: float = math.nan
@@ -797,7 +797,7 @@ class TrajectoryMetrics(_Record):
     nees: Consistency | None = None          # (x, y, yaw), 3 dof
     coverage: Coverage | None = None
     turn_lag: TurnLag | None = None
-    dropouts: list = field(default_factory=list)    # DropoutRecovery per window
+    dropouts: list[DropoutRecovery] = field(default_factory=list)    # one per window
     gyro_bias: BiasError | None = None
     accel_bias: BiasError | None = None
     skipped: dict = field(default_factory=dict)     # metric -> why it does not apply
@@ -859,8 +859,8 @@ class Metrics(_Record):
     options: dict = field(default_factory=dict)
     online: TrajectoryMetrics = field(default_factory=TrajectoryMetrics)
     smoothed: TrajectoryMetrics | None = None
-    nis: dict = field(default_factory=dict)             # sensor -> NisStats
-    innovations: dict = field(default_factory=dict)     # sensor -> variable -> InnovationStats
+    nis: dict[str, NisStats] = field(default_factory=dict)                        # per sensor
+    innovations: dict[str, dict[str, InnovationStats]] = field(default_factory=dict)  # sensor -> variable
     transform_age: TransformAge | None = None
     skipped: dict = field(default_factory=dict)
 

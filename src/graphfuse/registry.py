@@ -36,6 +36,9 @@ def get(name: str) -> Estimator:
     return eps[name].load()
 
 
-def run_estimator(name: str, recording: Recording, config) -> EstimateLog:
+def run_estimator(estimator: str | Estimator, recording: Recording, config) -> EstimateLog:
+    """Run an estimator (by name, or the object a study entry loaded) on the inputs of `recording`: ground truth
+    is split off here, and the estimator gets its own copy, so the caller's recording stays as recorded."""
     inputs, _truth = recording.split_truth()
-    return get(name).run(inputs, config)
+    est = get(estimator) if isinstance(estimator, str) else estimator
+    return est.run(inputs.copy(), config)

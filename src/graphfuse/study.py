@@ -63,6 +63,13 @@ from graphfuse import registry
 from graphfuse.atomic import atomic_path, atomic_write_text
 from graphfuse.config import B, ConfigError, F, I, L, S, load_toml, validate
 from graphfuse.errors import GraphfuseError
+from graphfuse.io.results import (
+    CheckFinding,
+    CheckSummary,
+    JobChecks,
+    JobInfo,
+    JobRecord,
+)
 from graphfuse.plain import to_plain
 
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -482,11 +489,10 @@ def event_windows(faults: list, kidnaps: list, start_ns: int) -> list[tuple[int,
     return sorted(out)
 
 
-def _check_summary(report) -> dict:
+def _check_summary(report) -> CheckSummary:
     d = report.to_dict()
-    return {"summary": d["summary"],
-            "findings": [{k: f[k] for k in ("level", "topic", "code", "message")} for f in d["findings"]
-                         if f["level"] != "ok"]}
+    return CheckSummary(d["summary"], [CheckFinding(f["level"], f["topic"], f["code"], f["message"])
+                                       for f in d["findings"] if f["level"] != "ok"])
 
 
 def run_job(job: Job) -> dict:
@@ -500,10 +506,9 @@ def run_job(job: Job) -> dict:
     from graphfuse.rl_params import RlParams
 
     t_job = time.perf_counter()
-    info = {"key": job.key, "study": job.study, "scenario": job.scenario, "scenario_file": job.scenario_path,
-            "seed": job.seed, "fault": job.fault, "inject": list(job.inject), "estimator": job.estimator,
-            "entry": job.entry, "config": job.config_path, "options": dict(job.options),
-            "code_version": code_version(job.entry)}
+    record = JobRecord(job=JobInfo(job.key, job.study, job.scenario, job.scenario_path, job.seed, job.fault,
+                                   list(job.inject), job.estimator, job.entry, job.config_path, dict(job.options),
+                                   code_version(job.entry)))
     log: EstimateLog | None = None
     try:
         rec = read_bag(job.bag_path)
@@ -514,38 +519,36 @@ def run_job(job: Job) -> dict:
         cfg = est.load_config(job.config_path, **dict(job.options))
         rl = getattr(cfg, "params", None)
         check_faulted = check_recording(faulted, rl if isinstance(rl, RlParams) else None)
-        inputs, truth = faulted.split_truth()      # as registry.run_estimator: the estimator never sees truth
+        inputs, truth = faulted.split_truth()      # truth for the evaluation only
         chatter = io.StringIO()       # an estimator's prints go to the record, not over the progress bar
         with contextlib.redirect_stdout(chatter), contextlib.redirect_stderr(chatter):
             t0 = time.perf_counter()
-            log = est.run(inputs.copy(), cfg)     # a copy: the evaluation sees the inputs as recorded
+            log = registry.run_estimator(est, faulted, cfg)     # the one truth split: it never sees truth
             runtime = time.perf_counter() - t0
         applied = faulted.metadata.get("faults") or []
         windows = event_windows(applied, truth.metadata.get("kidnap") or [], start_ns)
         opts = EvaluationOptions(**dict(job.evaluation), dropouts=windows)
         m = evaluate(log, truth, opts, inputs)
-        record = {"status": "ok", "job": info, "start_ns": int(start_ns), "end_ns": int(rec.end_ns),
-                  "faults_applied": applied, "fault_windows_s": [[(a - start_ns) / NS, (b - start_ns) / NS]
-                                                                 for a, b in windows],
-                  "runtime_s": runtime, "check": {"input": _check_summary(check_input),
-                                                  "faulted": _check_summary(check_faulted)},
-                  "diagnostics": _diagnostic_counts(log), "resets": log.meta.get("resets"),
-                  "estimator_output": chatter.getvalue()[-4000:],
-                  "metrics": m.to_dict()}
+        record = dataclasses.replace(
+            record, status="ok", start_ns=int(start_ns), end_ns=int(rec.end_ns), faults_applied=applied,
+            fault_windows_s=[[(a - start_ns) / NS, (b - start_ns) / NS] for a, b in windows], runtime_s=runtime,
+            check=JobChecks(_check_summary(check_input), _check_summary(check_faulted)),
+            diagnostics=_diagnostic_counts(log), resets=log.meta.get("resets"),
+            estimator_output=chatter.getvalue()[-4000:], metrics=m)
         series = _series_arrays(m, truth, opts)
     except Exception as e:        # a failing estimator is a result to report, not a crash of the study
-        record = {"status": "failed", "job": info, "error": f"{type(e).__name__}: {' '.join(str(e).split())}",
-                  "traceback": traceback.format_exc(limit=8)}
+        record = dataclasses.replace(record, status="failed", error=f"{type(e).__name__}: {' '.join(str(e).split())}",
+                                     traceback=traceback.format_exc(limit=8))
         series = None
-    record["job_wall_s"] = time.perf_counter() - t_job
+    record.job_wall_s = time.perf_counter() - t_job
     with atomic_path(Path(job.out_dir)) as d:
         d.mkdir()
         if log is not None and series is not None:
             log.save(d / "log.npz")
             write_states_tum(d / "trajectory.tum", log.states)
             np.savez_compressed(d / "series.npz", **series)
-        (d / "metrics.json").write_text(json.dumps(to_plain(record), indent=1, sort_keys=True, allow_nan=False))
-    return {"label": job.label, "status": record["status"], "error": record.get("error", "")}
+        (d / "metrics.json").write_text(json.dumps(record.to_dict(), indent=1, sort_keys=True, allow_nan=False))
+    return {"label": job.label, "status": record.status, "error": record.error}
 
 
 def _diagnostic_counts(log) -> dict:

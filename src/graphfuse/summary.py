@@ -33,61 +33,95 @@ from pathlib import Path
 
 from graphfuse.atomic import atomic_write_text
 from graphfuse.errors import GraphfuseError
+from graphfuse.io.results import JobRecord, at, typed_path
 
 NONDETERMINISTIC = ("runtime_s",)
 
+# Summary columns that are one number of the job record, by typed path (checked against JobRecord on import).
+NUMBER_COLUMNS = {
+    "ate_m": "metrics.online.ate.rmse",
+    "ate_se2_m": "metrics.online.ate_se2.rmse",
+    "ate_smoothed_m": "metrics.smoothed.ate.rmse",
+    "rpe_trans_m": "metrics.online.rpe.trans_rmse",
+    "heading_final_rad": "metrics.online.heading.final",
+    "heading_final_sigma_rad": "metrics.online.heading.final_sigma",
+    "heading_rmse_rad": "metrics.online.heading.rmse",
+    "nees_mean": "metrics.online.nees.mean",
+    "nees_in_band": "metrics.online.nees.fraction_in_band",
+    "coverage_2sigma": "metrics.online.coverage.mahalanobis.2",
+    "lag_s": "metrics.online.turn_lag.lag_s",
+    "runtime_s": "runtime_s",
+    "recovery_s": "metrics.online.dropouts.0.recovery_s",
+    "recovered": "metrics.online.dropouts.0.recovered",
+    "recovery_position_s": "metrics.online.dropouts.0.position.recovery_s",
+    "recovery_heading_s": "metrics.online.dropouts.0.heading.recovery_s",
+    "recovery_nees_s": "metrics.online.dropouts.0.nees.recovery_s",
+    "sigma_yaw_t0_rad": "metrics.online.dropouts.0.sigma_yaw_at_t0",
+    "sigma_yaw_t1_rad": "metrics.online.dropouts.0.sigma_yaw_at_t1",
+    "gyro_bias_error_z": "metrics.online.gyro_bias.final_error.2",
+    "gyro_bias_sigma_z": "metrics.online.gyro_bias.final_sigma.2",
+    "transform_age_mean_s": "metrics.transform_age.mean",
+    "resets": "resets",
+    "check_warn": "check.faulted.summary.warn",
+    "check_error": "check.faulted.summary.error",
+}
+# The per-sensor columns read these (a '*' is any sensor / variable / dimension).
+SOURCE_PATHS = {
+    "nis": "metrics.nis",
+    "nis_n": "metrics.nis.*.n",
+    "nis_mean": "metrics.nis.*.mean",
+    "nis_in_band": "metrics.nis.*.fraction_in_band",
+    "nis_accepted": "metrics.nis.*.accepted_fraction",
+    "nis_by_dim": "metrics.nis.*.by_dim",
+    "nis_mean_per_dof": "metrics.nis.*.by_dim.*.mean_per_dof",
+    "innovations": "metrics.innovations",
+    "innovation_rho": "metrics.innovations.*.*.autocorrelation.0",
+    "findings": "check.faulted.findings",
+    "finding_code": "check.faulted.findings.0.code",
+    "scenario": "job.scenario", "fault": "job.fault", "estimator": "job.estimator", "seed": "job.seed",
+    "key": "job.key", "status": "status", "error": "error",
+}
 
-def _get(d, *path):
-    for p in path:
-        if d is None:
-            return None
-        if isinstance(d, list):
-            d = d[p] if isinstance(p, int) and -len(d) <= p < len(d) else None
-        else:
-            d = d.get(p)
-    return d
+
+def declared_paths() -> tuple[dict[str, tuple], dict[str, tuple]]:
+    """Every path the summary reads, checked against the typed job record (TypeError naming a missing field)."""
+    return ({k: typed_path(JobRecord, v) for k, v in NUMBER_COLUMNS.items()},
+            {k: typed_path(JobRecord, v) for k, v in SOURCE_PATHS.items()})
+
+
+_NUMBER, _SOURCE = declared_paths()        # a renamed metrics field fails here, on import
+
+
+def _name(key: str):
+    """The last field name of a source path: what to read inside one sensor's (or variable's) record."""
+    return _SOURCE[key][-1]
 
 
 def row_from_metrics(rec: dict) -> dict:
-    """The summary row of one job's metrics.json record."""
-    job = rec.get("job", {})
-    row = {"scenario": job.get("scenario"), "fault": job.get("fault"), "estimator": job.get("estimator"),
-           "seed": job.get("seed"), "status": rec.get("status")}
-    if rec.get("status") != "ok":
-        row["error"] = rec.get("error", "")
+    """The summary row of one job's metrics.json record (a saved JobRecord)."""
+    row = {k: at(rec, _SOURCE[k]) for k in ("scenario", "fault", "estimator", "seed", "status")}
+    if row["status"] != "ok":
+        row["error"] = at(rec, _SOURCE["error"]) or ""
         return row
-    m = rec["metrics"]
-    on = m["online"]
-    row.update({
-        "ate_m": _get(on, "ate", "rmse"),
-        "ate_se2_m": _get(on, "ate_se2", "rmse"),
-        "ate_smoothed_m": _get(m, "smoothed", "ate", "rmse"),
-        "rpe_trans_m": _get(on, "rpe", "trans_rmse"),
-        "heading_final_rad": _get(on, "heading", "final"),
-        "heading_final_sigma_rad": _get(on, "heading", "final_sigma"),
-        "heading_rmse_rad": _get(on, "heading", "rmse"),
-        "nees_mean": _get(on, "nees", "mean"),
-        "nees_in_band": _get(on, "nees", "fraction_in_band"),
-        "coverage_2sigma": _get(on, "coverage", "mahalanobis", "2"),
-        "lag_s": _get(on, "turn_lag", "lag_s"),
-        "runtime_s": rec.get("runtime_s"),
-    })
+    row.update({k: at(rec, path) for k, path in _NUMBER.items()})
     nis, n_tot, n_in = {}, 0, 0.0
-    for sensor, s in sorted((m.get("nis") or {}).items()):
-        nis[sensor] = {"n": s.get("n"), "mean": s.get("mean"), "in_band": s.get("fraction_in_band"),
-                       "accepted": s.get("accepted_fraction")}
-        if s.get("n") and s.get("fraction_in_band") is not None:
-            n_tot += s["n"]
-            n_in += s["n"] * s["fraction_in_band"]
+    for sensor, s in sorted((at(rec, _SOURCE["nis"]) or {}).items()):
+        n, in_band = s.get(_name("nis_n")), s.get(_name("nis_in_band"))
+        nis[sensor] = {"n": n, "mean": s.get(_name("nis_mean")), "in_band": in_band,
+                       "accepted": s.get(_name("nis_accepted"))}
+        if n and in_band is not None:
+            n_tot += n
+            n_in += n * in_band
     row["nis_in_band"] = n_in / n_tot if n_tot else None
-    per_dof = [c.get("mean_per_dof") for s in (m.get("nis") or {}).values() for c in (s.get("by_dim") or {}).values()
-               if c.get("mean_per_dof") is not None]
+    per_dof = [c.get(_name("nis_mean_per_dof")) for s in (at(rec, _SOURCE["nis"]) or {}).values()
+               for c in (s.get(_name("nis_by_dim")) or {}).values() if c.get(_name("nis_mean_per_dof")) is not None]
     row["nis_mean_per_dof_max"] = max(per_dof, default=None)
     row["nis"] = nis
     rho = {}
-    for sensor, comps in sorted((m.get("innovations") or {}).items()):
+    rho_field, rho_lag = _SOURCE["innovation_rho"][-2:]
+    for sensor, comps in sorted((at(rec, _SOURCE["innovations"]) or {}).items()):
         for var, st in sorted(comps.items()):
-            r1 = _get(st, "autocorrelation", 0)
+            r1 = at(st, (rho_field, rho_lag))
             if r1 is not None:
                 rho[f"{sensor}:{var}"] = r1
     row["innovation_rho1"] = max((abs(v) for v in rho.values()), default=None)
@@ -98,20 +132,7 @@ def row_from_metrics(rec: dict) -> dict:
         if var in ("yaw", "vyaw") and (sensor not in yaw or abs(v) > abs(yaw[sensor])):
             yaw[sensor] = v
     row["innovation_rho1_yaw"] = yaw
-    drop = _get(on, "dropouts", 0)
-    row["recovery_s"] = _get(drop, "recovery_s")
-    row["recovered"] = _get(drop, "recovered")
-    for part in ("position", "heading", "nees"):
-        row[f"recovery_{part}_s"] = _get(drop, part, "recovery_s")
-    row["sigma_yaw_t0_rad"] = _get(drop, "sigma_yaw_at_t0")
-    row["sigma_yaw_t1_rad"] = _get(drop, "sigma_yaw_at_t1")
-    row["gyro_bias_error_z"] = _get(on, "gyro_bias", "final_error", 2)
-    row["gyro_bias_sigma_z"] = _get(on, "gyro_bias", "final_sigma", 2)
-    row["transform_age_mean_s"] = _get(m, "transform_age", "mean")
-    row["resets"] = rec.get("resets")             # failure resets of an estimator that has them (the smoother)
-    chk = _get(rec, "check", "faulted", "summary") or {}
-    row["check_warn"], row["check_error"] = chk.get("warn"), chk.get("error")
-    row["check_codes"] = sorted({f["code"] for f in _get(rec, "check", "faulted", "findings") or []})
+    row["check_codes"] = sorted({f[_name("finding_code")] for f in at(rec, _SOURCE["findings"]) or []})
     return row
 
 
@@ -132,7 +153,7 @@ def build_summary(results_dir: str | Path) -> dict:
         if p.is_file():
             rec = json.loads(p.read_text())
             row = row_from_metrics(rec)
-            if _get(rec, "job", "key") != j["key"]:
+            if at(rec, _SOURCE["key"]) != j["key"]:
                 row["stale"] = True       # from an older version of the inputs or code
         else:
             row = {k: j[k] for k in ("scenario", "fault", "estimator", "seed")} | {"status": "missing"}

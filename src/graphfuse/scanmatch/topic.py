@@ -10,27 +10,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from graphfuse.errors import GraphfuseError
+from graphfuse.io.messages import TWIST_COV
 from graphfuse.recording import Recording, Topic
 from graphfuse.scanmatch.icp import IcpParams, IcpResult, icp, prepare, scan_points
+from graphfuse.topics import resolve_topic
 
-SCAN = "sensor_msgs/msg/LaserScan"
-TWIST_COV = "geometry_msgs/msg/TwistWithCovarianceStamped"
 UNUSED_VARIANCE = 1e6     # twist rows the scan matcher does not measure (vz, wx, wy)
-
-
-def scan_topic_name(rec: Recording, want: str = "") -> str:
-    if want:
-        if want not in rec.topics:
-            raise GraphfuseError(f"scan topic '{want}' is not in the bag (topics: {', '.join(sorted(rec.topics))})")
-        return want
-    names = [t.name for t in rec.of_type(SCAN) if len(t)]
-    if not names:
-        raise GraphfuseError(f"the bag has no {SCAN} topic to match")
-    if len(names) > 1:
-        raise GraphfuseError(f"several {SCAN} topics ({', '.join(names)}): name one (smoother config "
-                             f"[scan] topic = \"...\")")
-    return names[0]
 
 
 def scan_points_of(topic: Topic, i: int, base_T_laser: np.ndarray) -> np.ndarray:
@@ -66,7 +51,7 @@ def match_consecutive(rec: Recording, scan: str = "", base_frame: str = "base_li
                       params: IcpParams | None = None, every: int = 1):
     """ICP of scan i (source) against scan i - every (target), in the base frame; initial guess: the previous
     increment (constant velocity). Returns (stamps of the later scans (M,), intervals s (M,), results)."""
-    name = scan_topic_name(rec, scan)
+    name = resolve_topic(rec, "scan", scan, where="scan matcher", option="the scan option")
     topic = rec[name]
     frames = sorted(set(topic.frame_id.tolist()))
     T = rec.static_tf().lookup(base_frame, frames[0])     # raises naming the frames when missing

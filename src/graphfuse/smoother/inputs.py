@@ -24,39 +24,30 @@ from graphfuse.errors import GraphfuseError
 from graphfuse.estimate_log import ERROR, WARN
 from graphfuse.limits import beyond
 from graphfuse.reasons import NONFINITE, STAMP_BACKWARDS, first
-from graphfuse.recording import TRUTH_PREFIX, Recording
+from graphfuse.recording import Recording
+from graphfuse.topics import ROLES, resolve_topic
 from graphfuse.transforms import TfTree, quat_to_rpy
 
-ODOM, IMU = "nav_msgs/msg/Odometry", "sensor_msgs/msg/Imu"
 NOISE_RATIO = 2.0     # a measured spread this many times the message's sigma replaces it
-OUTPUT_TOPICS = ("/odometry/filtered",)
 
 
 def detect_topics(rec: Recording, odom: str, imu: str, use_odom: bool = True,
                   use_imu: bool = True) -> tuple[str | None, str | None, list[str]]:
-    """Pick the odometry and IMU topics (configured, or the only candidate; none when the selection does not
-    use that sensor). Returns (odom, imu, notes)."""
+    """The odometry and IMU topics, through the one resolver (configured, or the only candidate; none when the
+    selection does not use that sensor). Returns (odom, imu, notes)."""
     notes = []
 
-    def pick(kind, want, label):
-        if want:
-            if want not in rec.topics:
-                raise GraphfuseError(f"configured {label} topic '{want}' is not in the bag "
-                                     f"(topics: {', '.join(sorted(rec.topics))})")
-            return want
-        cands = [t.name for t in rec.of_type(kind)
-                 if not t.name.startswith(TRUTH_PREFIX) and t.name not in OUTPUT_TOPICS and len(t)]
-        if len(cands) == 1:
-            notes.append(f"using {label} topic {cands[0]} (the only {kind})")
-            return cands[0]
-        if not cands:
-            notes.append(f"no {kind} topic: running without {label}")
-            return None
-        raise GraphfuseError(f"several {kind} topics ({', '.join(cands)}): name one in the smoother config "
-                             f"([topics] {label} = \"...\")")
+    def pick(role, want):
+        name = resolve_topic(rec, role, want, where="smoother", option=f'[topics] {role} = "..." in the smoother '
+                             f"config", required=False)
+        if name is None:
+            notes.append(f"no {ROLES[role]} topic: running without {role}")
+        elif not want:
+            notes.append(f"using {role} topic {name} (the only {ROLES[role]})")
+        return name
 
-    o = pick(ODOM, odom, "odom") if use_odom else None
-    i = pick(IMU, imu, "imu") if use_imu else None
+    o = pick("odom", odom) if use_odom else None
+    i = pick("imu", imu) if use_imu else None
     if o is None and i is None:
         raise GraphfuseError("the bag has neither a nav_msgs/Odometry nor a sensor_msgs/Imu topic to fuse")
     return o, i, notes

@@ -21,9 +21,10 @@ from graphfuse.estimate_log import OK, WARN
 from graphfuse.recording import Recording
 from graphfuse.scanmatch.icp import IcpParams, IcpResult, between, icp, prepare
 from graphfuse.scanmatch.loop import LoopParams, candidates, relative_prediction, verify
-from graphfuse.scanmatch.topic import scan_points_of, scan_topic_name
+from graphfuse.scanmatch.topic import scan_points_of
 from graphfuse.smoother import factors
 from graphfuse.smoother.inputs import integrate_twist
+from graphfuse.topics import resolve_topic
 from graphfuse.transforms import TfTree, wrap_angle
 
 INJECTED_COV3 = np.diag([0.01, 0.01, 0.005]) ** 2   # a confident-looking closure, for injected (test) ones
@@ -49,7 +50,8 @@ class KeyframeScans:
     def __init__(self, inputs: Recording, cfg: dict, base: str, tf: TfTree, t0: int, diag: list):
         sc = cfg["scan"]
         try:
-            self.name = scan_topic_name(inputs, sc["topic"])
+            self.name = resolve_topic(inputs, "scan", sc["topic"], where="smoother",
+                                      option='[scan] topic = "..." in the smoother config')
         except GraphfuseError as e:
             raise GraphfuseError(f"[scan] enabled but {e}") from None
         self.topic = inputs[self.name]
