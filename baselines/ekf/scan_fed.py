@@ -2,7 +2,7 @@
 
 The increments come from graphfuse.scanmatch.topic.scan_match_topic (consecutive-scan ICP, covariance with
 degenerate directions inflated) and are added to the inputs as /scan_match/twist; the EKF is found through
-the registry like any estimator and reads baselines/ekf/configs/sim_rover_scan.yaml by default, so the study
+the registry like any estimator and reads configs/sim_rover_scan.yaml (beside this module) by default, so the study
 can compare what the smoother can correct (loop closures) with what a filter fusing the same scan evidence
 cannot.
 """

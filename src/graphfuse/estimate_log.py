@@ -20,13 +20,26 @@ import io
 import json
 import os
 from dataclasses import dataclass, field
+from enum import IntEnum
 from pathlib import Path
 
 import numpy as np
 
 from graphfuse.atomic import atomic_write_bytes
 
-OK, WARN, ERROR = 0, 1, 2
+class Level(IntEnum):
+    """How bad a diagnostic is: ROS diagnostic_msgs' OK / WARN / ERROR (0 / 1 / 2). Estimators and the checker
+    use these; `word` is the checker's spelling ("ok", "warn", "error")."""
+    OK = 0
+    WARN = 1
+    ERROR = 2
+
+    @property
+    def word(self) -> str:
+        return self.name.lower()
+
+
+OK, WARN, ERROR = Level.OK, Level.WARN, Level.ERROR
 
 
 @dataclass
@@ -130,14 +143,23 @@ class DiagnosticTable:
 
 
 class DiagnosticRecorder:
+    """The one diagnostic sink: rows (t, level, source, message). In a log t is the header stamp in ns; a smoother
+    step records its keyframe time in s, which the estimator stamps when it takes the step's rows."""
+
     def __init__(self):
         self.rows: list[tuple] = []
 
-    def add(self, t_ns: int, level: int, source: str, message: str) -> None:
-        self.rows.append((int(t_ns), int(level), source, message))
+    def add(self, t, level: int, source: str, message: str) -> None:
+        self.rows.append((t, Level(level), source, message))
+
+    def __iter__(self):
+        return iter(self.rows)
+
+    def __len__(self) -> int:
+        return len(self.rows)
 
     def build(self) -> DiagnosticTable:
-        return DiagnosticTable(np.array([r[0] for r in self.rows], np.int64),
+        return DiagnosticTable(np.array([int(r[0]) for r in self.rows], np.int64),
                                np.array([r[1] for r in self.rows], np.int64),
                                np.array([r[2] for r in self.rows], dtype=str),
                                np.array([r[3] for r in self.rows], dtype=str))

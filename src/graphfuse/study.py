@@ -63,6 +63,7 @@ from graphfuse import registry
 from graphfuse.atomic import atomic_path, atomic_write_text
 from graphfuse.config import B, ConfigError, F, I, L, S, load_toml, validate
 from graphfuse.errors import GraphfuseError
+from graphfuse.estimate_log import Level
 from graphfuse.io.results import (
     CheckFinding,
     CheckSummary,
@@ -557,7 +558,7 @@ def _diagnostic_counts(log) -> dict:
         return {}
     out: dict[str, int] = {}
     for lvl, src in zip(d.level.tolist(), d.source.tolist()):
-        k = f"{['OK', 'WARN', 'ERROR'][min(max(int(lvl), 0), 2)]} {src}"
+        k = f"{Level(min(max(int(lvl), 0), 2)).name} {src}"
         out[k] = out.get(k, 0) + 1
     return out
 

@@ -103,14 +103,13 @@ class RoverSmoother:
         if not firsts:
             raise GraphfuseError("the selected odometry and IMU topics hold no messages")
         self.t0 = min(firsts)
-        diag = []
         wcfg, icfg = dict(cfg["wheel"]), dict(cfg["imu"])
         if self.sel.sensor_timeout is not None:      # robot_localization's sensor_timeout, for both sensors
             wcfg["timeout"] = icfg["timeout"] = max(self.sel.sensor_timeout, 1e-3)
         cfg = self.cfg = {**cfg, "wheel": wcfg, "imu": icfg}
-        self.wheel = wheel_stream(inputs, self.odom_name, wcfg, self.t0, diag) if self.odom_name else None
+        self.wheel = wheel_stream(inputs, self.odom_name, wcfg, self.t0, self.dlog) if self.odom_name else None
         self.base = self.sel.base_frame or (self.wheel.child if self.wheel else "base_link")
-        self.imu = imu_stream(inputs, self.imu_name, icfg, self.base, tf, self.t0, diag) if self.imu_name else None
+        self.imu = imu_stream(inputs, self.imu_name, icfg, self.base, tf, self.t0, self.dlog) if self.imu_name else None
         for stream, c, what in ((self.wheel, wcfg, "wheel"), (self.imu, icfg, "imu")):
             # a gap is a gap only when it is longer than the sensor's own rhythm: robot_localization's
             # sensor_timeout (one filter period) would split a 10 Hz odometry into pieces
@@ -125,8 +124,6 @@ class RoverSmoother:
                 self.imu.acc_density = 1e3            # not selected: the preintegration carries the gyro only
             if not self.sel.imu.gyro:
                 self.imu.gyro_density = 1e3
-        for t_ns, level, src, msg in diag:
-            self.dlog.add(t_ns, level, src, msg)
         streams = [st for st in (self.wheel, self.imu) if st is not None and st.t.size]
         if not streams:
             raise GraphfuseError("no usable odometry or IMU message to fuse")
@@ -159,10 +156,7 @@ class RoverSmoother:
         self.scans = self.scan_source = self.loop = None
         self.post = []
         if cfg["scan"]["enabled"]:
-            scan_diag = []
-            self.scans = KeyframeScans(inputs, cfg, self.base, tf, self.t0, scan_diag)
-            for t_ns, level, src, msg in scan_diag:
-                self.dlog.add(t_ns, level, src, msg)
+            self.scans = KeyframeScans(inputs, cfg, self.base, tf, self.t0, self.dlog)
             self.scan_source = ScanMatch(self.scans, cfg, self.wheel, self)
             if cfg["loop_closure"]["enabled"]:
                 if self.Backend.removes_factors and self.Backend.keeps_past and self.Backend.online:

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from graphfuse.errors import GraphfuseError
-from graphfuse.estimate_log import ERROR, WARN
+from graphfuse.estimate_log import ERROR, WARN, DiagnosticRecorder
 from graphfuse.limits import beyond
 from graphfuse.reasons import NONFINITE, STAMP_BACKWARDS, first
 from graphfuse.recording import Recording
@@ -60,7 +60,7 @@ def _finite_rows(*arrays) -> np.ndarray:
     return ok
 
 
-def _within_limits(topic, name: str, diag: list, checks) -> np.ndarray:
+def _within_limits(topic, name: str, diag: DiagnosticRecorder, checks) -> np.ndarray:
     """Messages whose field stays within its declared physical limit (sensor full scale, vehicle speed);
     the others are dropped with one diagnostic per field naming the first message, its value and the limit."""
     keep = np.ones(len(topic), bool)
@@ -69,9 +69,9 @@ def _within_limits(topic, name: str, diag: list, checks) -> np.ndarray:
             over = np.any(np.abs(values) > limit, axis=1)
         if over.any():
             i = int(np.flatnonzero(over)[0])
-            diag.append((int(topic.stamp[i]), WARN, name,
+            diag.add(int(topic.stamp[i]), WARN, name,
                          f"{int(over.sum())} messages with {beyond(field, limit, unit)} dropped "
-                         f"(first: message {i}, {field} = {np.asarray(values[i]).round(3).tolist()})"))
+                         f"(first: message {i}, {field} = {np.asarray(values[i]).round(3).tolist()})")
             keep &= ~over
     return keep
 
@@ -86,11 +86,11 @@ def _not_psd(cov: np.ndarray) -> np.ndarray:
     return (ev[:, 0] < -1e-9 * scale) | asym
 
 
-def _stamp_order(stamp, name, diag) -> np.ndarray:
+def _stamp_order(stamp, name, diag: DiagnosticRecorder) -> np.ndarray:
     if np.any(np.diff(stamp) < 0):
         back = np.concatenate([[False], np.diff(stamp) < 0])
-        diag.append((int(stamp[0]), WARN, name, f"{int(back.sum())} messages with a {STAMP_BACKWARDS}: taken in "
-                                                f"stamp order ({first(back)})"))
+        diag.add(int(stamp[0]), WARN, name, f"{int(back.sum())} messages with a {STAMP_BACKWARDS}: taken in "
+                                                f"stamp order ({first(back)})")
     return np.argsort(stamp, kind="stable")
 
 
@@ -123,7 +123,7 @@ class ImuStream:
     orientation_var: np.ndarray | None = None  # (N, 3) roll pitch yaw variances from the message
 
 
-def wheel_stream(rec: Recording, name: str, cfg: dict, t0: int, diag: list) -> WheelStream:
+def wheel_stream(rec: Recording, name: str, cfg: dict, t0: int, diag: DiagnosticRecorder) -> WheelStream:
     topic = rec[name]
     twist = np.concatenate([topic["linear"][:, :2], topic["angular"][:, 2:3]], axis=1)
     cov = topic["twist_covariance"][:, [0, 1, 5]][:, :, [0, 1, 5]] * cfg["covariance_scale"]
@@ -133,8 +133,8 @@ def wheel_stream(rec: Recording, name: str, cfg: dict, t0: int, diag: list) -> W
         d[...] = np.where(np.isfinite(d) & (d > 0) & (d != -1), np.maximum(d, floor), d)
     ok = _finite_rows(twist, cov)
     if not ok.all():
-        diag.append((int(topic.stamp[0]), WARN, name, f"{int((~ok).sum())} messages dropped: {NONFINITE} "
-                                                       f"({first(~ok)})"))
+        diag.add(int(topic.stamp[0]), WARN, name, f"{int((~ok).sum())} messages dropped: {NONFINITE} "
+                                                       f"({first(~ok)})")
     ok &= _within_limits(topic, name, diag, (("linear", twist[:, :2], cfg["max_speed"], "m/s"),
                                              ("angular.z", twist[:, 2:], cfg["max_yaw_rate"], "rad/s")))
     diag_cov = np.diagonal(cov, axis1=1, axis2=2)
@@ -142,14 +142,14 @@ def wheel_stream(rec: Recording, name: str, cfg: dict, t0: int, diag: list) -> W
     not_psd = ok & ~bad_cov & _not_psd(cov)
     if not_psd.any():      # a covariance that is not one: set the field aside, fuse the twist (as the peer does)
         i = int(np.flatnonzero(not_psd)[0])
-        diag.append((int(topic.stamp[i]), WARN, name,
+        diag.add(int(topic.stamp[i]), WARN, name,
                      f"{int(not_psd.sum())} messages with a twist covariance that is not positive semi-definite "
                      f"(first: message {i}, vx/vy/wz block eigenvalues {np.round(np.linalg.eigvalsh(cov[i]), 6).tolist()}): "
-                     f"their twist is fused with sigmas {cfg['default_sigmas']} (vx vy wz)"))
+                     f"their twist is fused with sigmas {cfg['default_sigmas']} (vx vy wz)")
     if bad_cov.any():
-        diag.append((int(topic.stamp[0]), WARN, name,
+        diag.add(int(topic.stamp[0]), WARN, name,
                      f"{int(bad_cov.sum())} messages with missing/zero/negative twist covariance: "
-                     f"using sigmas {cfg['default_sigmas']} (vx vy wz)"))
+                     f"using sigmas {cfg['default_sigmas']} (vx vy wz)")
     cov[bad_cov | not_psd] = np.diag(np.square(cfg["default_sigmas"]))
     stamp = topic.stamp[ok]
     order = _stamp_order(stamp, name, diag)
@@ -169,23 +169,23 @@ def wheel_stream(rec: Recording, name: str, cfg: dict, t0: int, diag: list) -> W
 
 
 def imu_stream(rec: Recording, name: str, cfg: dict, base_frame: str, tf: TfTree, t0: int,
-               diag: list) -> ImuStream | None:
+               diag: DiagnosticRecorder) -> ImuStream | None:
     topic = rec[name]
     gyro, acc = topic["angular_velocity"], topic["linear_acceleration"]
     ok = _finite_rows(gyro, acc)
     if not ok.all():
-        diag.append((int(topic.stamp[0]), WARN, name, f"{int((~ok).sum())} messages dropped: {NONFINITE} "
-                                                       f"({first(~ok)})"))
+        diag.add(int(topic.stamp[0]), WARN, name, f"{int((~ok).sum())} messages dropped: {NONFINITE} "
+                                                       f"({first(~ok)})")
     ok &= _within_limits(topic, name, diag, (("angular_velocity", gyro, cfg["max_angular_rate"], "rad/s"),
                                              ("linear_acceleration", acc, cfg["max_acceleration"], "m/s^2")))
     if not ok.any():
-        diag.append((int(topic.stamp[0]), ERROR, name, "no usable IMU message: running without the IMU"))
+        diag.add(int(topic.stamp[0]), ERROR, name, "no usable IMU message: running without the IMU")
         return None
     gcov = topic["angular_velocity_covariance"][ok]
     acov = topic["linear_acceleration_covariance"][ok]
     if np.all(gcov[:, 0, 0] == -1) or np.allclose(gyro[ok], 0.0):
-        diag.append((int(topic.stamp[0]), ERROR, name,
-                     "IMU carries no angular velocity (REP-145 covariance -1 or all zero): not used"))
+        diag.add(int(topic.stamp[0]), ERROR, name,
+                     "IMU carries no angular velocity (REP-145 covariance -1 or all zero): not used")
         return None
     frames = set(topic.frame_id[ok].tolist())
     frame = sorted(frames)[0]
@@ -202,16 +202,16 @@ def imu_stream(rec: Recording, name: str, cfg: dict, base_frame: str, tf: TfTree
         spread = measured_spread(t, values, cfg["noise_window"]) if cfg["noise_from_data"] else 0.0
         if np.any(cov[:, 0, 0] == -1) or np.any(var <= 0):
             used = max(default, spread / float(np.sqrt(rate)))     # the data's own spread when it is larger
-            diag.append((int(topic.stamp[0]), WARN, name, f"{label} covariance missing or zero (REP-145): "
+            diag.add(int(topic.stamp[0]), WARN, name, f"{label} covariance missing or zero (REP-145): "
                          f"using noise density {used:.3g}" + (f" (the spread the data show; default {default})"
-                                                             if used > default else "")))
+                                                             if used > default else ""))
             return used
         claimed = float(np.sqrt(np.max(var)))           # per-sample sigma; variance = density^2 * rate
         if spread > NOISE_RATIO * claimed:
-            diag.append((int(topic.stamp[0]), WARN, name,
+            diag.add(int(topic.stamp[0]), WARN, name,
                          f"{label} covariance in the messages (sigma {claimed:.3g} per sample) is below the spread "
                          f"measured within {cfg['noise_window']:g} s windows (sigma {spread:.3g}: noise and "
-                         f"vibration): the measured spread is used"))
+                         f"vibration): the measured spread is used")
             claimed = spread
         return claimed / float(np.sqrt(rate))
 
@@ -221,9 +221,9 @@ def imu_stream(rec: Recording, name: str, cfg: dict, base_frame: str, tf: TfTree
     a = acc[ok][order]
     g_norm = float(np.linalg.norm(np.mean(a[: max(1, int(rate))], axis=0)))
     if g_norm < 2.0:
-        diag.append((int(topic.stamp[0]), WARN, name,
+        diag.add(int(topic.stamp[0]), WARN, name,
                      f"accelerometer mean |a| = {g_norm:.2f} m/s^2 at the start: gravity seems removed "
-                     f"(REP-145 wants it included); accelerometer not trusted, gyro only"))
+                     f"(REP-145 wants it included); accelerometer not trusted, gyro only")
         ad = 1e3
     q = topic["orientation"][ok][order]
     ocov = topic["orientation_covariance"][ok][order]
@@ -238,8 +238,8 @@ def imu_stream(rec: Recording, name: str, cfg: dict, base_frame: str, tf: TfTree
         ori_var = np.where(np.isfinite(d), d, 0.0)
         n_bad = int((~q_ok).sum())
         if n_bad:
-            diag.append((int(topic.stamp[0]), WARN, name, f"{n_bad} of {q_ok.size} messages carry no usable "
-                         f"orientation (covariance -1, zero or non-unit quaternion): no orientation factor there"))
+            diag.add(int(topic.stamp[0]), WARN, name, f"{n_bad} of {q_ok.size} messages carry no usable "
+                         f"orientation (covariance -1, zero or non-unit quaternion): no orientation factor there")
     return ImuStream(t, gyro[ok][order], a, gd, ad, frame, body_T_imu, ori, ori_ok, ori_var)
 
 

@@ -17,7 +17,7 @@ from gtsam.symbol_shorthand import X
 from scipy.stats import chi2
 
 from graphfuse.errors import GraphfuseError
-from graphfuse.estimate_log import OK, WARN
+from graphfuse.estimate_log import OK, WARN, DiagnosticRecorder
 from graphfuse.recording import Recording
 from graphfuse.scanmatch.icp import IcpParams, IcpResult, between, icp, prepare
 from graphfuse.scanmatch.loop import LoopParams, candidates, relative_prediction, verify
@@ -47,7 +47,7 @@ class KeyframeScans:
     """Scans attached to keyframes (the scan nearest the keyframe time, if within `max_offset`), in the base
     frame; targets (KD-tree + normals) built once per keyframe and kept for loop closures."""
 
-    def __init__(self, inputs: Recording, cfg: dict, base: str, tf: TfTree, t0: int, diag: list):
+    def __init__(self, inputs: Recording, cfg: dict, base: str, tf: TfTree, t0: int, diag: DiagnosticRecorder):
         sc = cfg["scan"]
         try:
             self.name = resolve_topic(inputs, "scan", sc["topic"], where="smoother",
@@ -58,7 +58,7 @@ class KeyframeScans:
         frames = sorted(set(self.topic.frame_id.tolist()))
         self.base_T_laser = tf.lookup(base, frames[0])     # raises naming the frames: never silently identity
         if abs(self.base_T_laser[2, 0]) > 1e-6 or abs(self.base_T_laser[2, 1]) > 1e-6:
-            diag.append((t0, WARN, self.name, "laser is tilted relative to the base: scans projected flat"))
+            diag.add(t0, WARN, self.name, "laser is tilted relative to the base: scans projected flat")
         order = np.argsort(self.topic.stamp, kind="stable")
         self.order = order
         self.t = (self.topic.stamp[order] - t0) * 1e-9
@@ -146,14 +146,14 @@ class DegeneracyReport:
         if res.degenerate:
             self.total += 1
             if self.run == 0:
-                s.diagnostics.append((s.b, WARN, self.source,
+                s.diagnostics.add(s.b, WARN, self.source,
                          f"degenerate scan match X({i})->X({k}): {res.describe_degeneracy()} unobservable "
                          f"(Hessian eigenvalue ratio {res.eigenvalues[0] / res.eigenvalues[-1]:.1e}); "
-                         f"covariance inflated to sigma {sigma:g} along it"))
+                         f"covariance inflated to sigma {sigma:g} along it")
             self.run += 1
         elif self.run:
-            s.diagnostics.append((s.b, OK, self.source, f"scan matching well conditioned again at X({k}) after "
-                                                        f"{self.run} degenerate matches"))
+            s.diagnostics.add(s.b, OK, self.source, f"scan matching well conditioned again at X({k}) after "
+                                                        f"{self.run} degenerate matches")
             self.run = 0
 
 
@@ -175,8 +175,8 @@ class ScanMatch:
         if not (np.all(np.isfinite(res.cov)) and res.fitness >= sc["min_fitness"]):
             self.stats["failed"] += 1
             if self.stats["failed"] in (1, 10, 100, 1000):
-                s.diagnostics.append((s.b, WARN, scans.name, f"scan match X({i})->X({k}) not used (fitness "
-                                      f"{res.fitness:.2f}, {res.n_inliers} inliers); {self.stats['failed']} so far"))
+                s.diagnostics.add(s.b, WARN, scans.name, f"scan match X({i})->X({k}) not used (fitness "
+                                      f"{res.fitness:.2f}, {res.n_inliers} inliers); {self.stats['failed']} so far")
             return
         # a degenerate (corridor) match: tight yaw floor plus a term for ICP's turn bias (config.py)
         yaw_floor, per_rad = ((sc["degenerate_min_sigma_yaw"], sc["degenerate_sigma_yaw_per_rad"])

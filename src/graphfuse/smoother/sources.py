@@ -18,7 +18,7 @@ import numpy as np
 from gtsam.symbol_shorthand import X
 from scipy.stats import chi2
 
-from graphfuse.estimate_log import ERROR, OK, WARN
+from graphfuse.estimate_log import ERROR, OK, WARN, DiagnosticRecorder
 from graphfuse.smoother import factors
 from graphfuse.smoother.inputs import (ImuStream, WheelStream, imu_samples, integrate_twist, pose_increment,
                                        twist_samples, vertical_travel)
@@ -47,7 +47,7 @@ class Step:
     still: bool = False
     imu_rejected: bool = False
     innovations: list = field(default_factory=list)   # (sensor, variables, e, S)
-    diagnostics: list = field(default_factory=list)   # (t_s, level, source, message)
+    diagnostics: DiagnosticRecorder = field(default_factory=DiagnosticRecorder)   # t in s; the estimator stamps them
 
     @property
     def dt(self) -> float:
@@ -68,7 +68,7 @@ class RateLimited:
     def __call__(self, s: Step, level: int, source: str, key: str, message: str) -> None:
         n = self.n[key] = self.n.get(key, 0) + 1
         if n in (1, 10, 100, 1000, 10000):
-            s.diagnostics.append((s.b, level, source, message + (f" ({n} so far)" if n > 1 else "")))
+            s.diagnostics.add(s.b, level, source, message + (f" ({n} so far)" if n > 1 else ""))
 
 
 class ImuPreintegration:
@@ -94,15 +94,15 @@ class ImuPreintegration:
                 s.pim = s.pred = None
                 ok = False
                 s.imu_rejected = True
-                s.diagnostics.append((s.b, ERROR, self.topic, f"IMU interval {s.a:.2f}-{s.b:.2f} s predicts a "
-                                      f"non-finite state: not fused"))
+                s.diagnostics.add(s.b, ERROR, self.topic, f"IMU interval {s.a:.2f}-{s.b:.2f} s predicts a "
+                                      f"non-finite state: not fused")
         if self.topic is not None:
             if self.was_ok and not ok and not s.imu_rejected:
                 self.gap_start = s.a
-                s.diagnostics.append((s.a, WARN, self.topic, f"imu data missing from t={s.a:.2f} s: wheel factors alone"))
+                s.diagnostics.add(s.a, WARN, self.topic, f"imu data missing from t={s.a:.2f} s: wheel factors alone")
             elif ok and not self.was_ok and self.gap_start is not None:
-                s.diagnostics.append((s.b, OK, self.topic, f"imu data back after {s.b - self.gap_start:.2f} s: bias "
-                                                           f"re-estimated from here"))
+                s.diagnostics.add(s.b, OK, self.topic, f"imu data back after {s.b - self.gap_start:.2f} s: bias "
+                                                           f"re-estimated from here")
                 self.gap_start = None
             self.was_ok = ok or s.imu_rejected
 
@@ -119,11 +119,11 @@ class ImuPreintegration:
         s.imu_rejected = True
         s.pred = None
         if self.rejections in (1, 10, 100, 1000):
-            s.diagnostics.append((s.b, ERROR, self.topic,
+            s.diagnostics.add(s.b, ERROR, self.topic,
                                   f"failure test 'step': keyframe step X({s.k - 1})->X({s.k}) at t={s.b:.2f} s: the "
                                   f"wheels reject the IMU prediction (NIS {nis:.3g} > {gate:.1f}; off by {yaw_off:.3g} "
                                   f"rad, {xy_off:.3g} m in {s.dt:.2f} s): this IMU interval is not fused "
-                                  f"({self.rejections} so far)"))
+                                  f"({self.rejections} so far)")
 
 
 class WheelOdometry:
@@ -202,9 +202,9 @@ class WheelOdometry:
             self._pose_increment(s, P if ok else None)
         if self.was_ok and not ok and self.topic:
             self.gap_start = s.a
-            s.diagnostics.append((s.a, WARN, self.topic, f"wheel data missing from t={s.a:.2f} s: IMU factors alone"))
+            s.diagnostics.add(s.a, WARN, self.topic, f"wheel data missing from t={s.a:.2f} s: IMU factors alone")
         elif ok and not self.was_ok and self.gap_start is not None:
-            s.diagnostics.append((s.b, OK, self.topic, f"wheel data back after {s.b - self.gap_start:.2f} s"))
+            s.diagnostics.add(s.b, OK, self.topic, f"wheel data back after {s.b - self.gap_start:.2f} s")
             self.gap_start = None
         self.was_ok = ok
 
@@ -267,8 +267,8 @@ class Standstill:
                 self.count += 1
         elif self.since is not None:
             if s.a - self.since >= 1.0:
-                s.diagnostics.append((s.a, OK, self.name, f"standstill {self.since:.1f}-{s.a:.1f} s: zero-velocity "
-                                                          f"factors held velocity and bias"))
+                s.diagnostics.add(s.a, OK, self.name, f"standstill {self.since:.1f}-{s.a:.1f} s: zero-velocity "
+                                                          f"factors held velocity and bias")
             self.since = None
 
 
