@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from baselines.ekf.node import EkfConfig, RosFilter
+from baselines.ekf.node import DEFAULT_CONFIG_NAME, EkfConfig, RosFilter, discover_inputs
 from graphfuse.errors import GraphfuseError
 from graphfuse.estimate_log import EstimateLog
 from graphfuse.recording import Recording
@@ -17,7 +17,7 @@ from graphfuse.rl_params import load_rl_params
 from graphfuse.transforms import parse_static_tf
 
 CONFIGS = Path(__file__).parent / "configs"
-DEFAULT_CONFIG = CONFIGS / "sim_rover.yaml"
+DEFAULT_CONFIG = CONFIGS / DEFAULT_CONFIG_NAME
 DUPLICATED_CONFIG = CONFIGS / "sim_rover_duplicated.yaml"
 
 # option -> (type, check, meaning)
@@ -42,7 +42,8 @@ class _Ekf:
         """robot_localization's parameter YAML (None: the shipped sim_rover.yaml), static transforms as
         "X Y Z YAW PITCH ROLL PARENT CHILD" strings, and the graphfuse-only options in OPTIONS."""
         params = load_rl_params(DEFAULT_CONFIG if path is None else path)
-        cfg = EkfConfig(params, [parse_static_tf(t) for t in static_tf], gyro_bias=self.gyro_bias)
+        cfg = EkfConfig(params, [parse_static_tf(t) for t in static_tf], gyro_bias=self.gyro_bias,
+                        discover=path is None)
         for key, value in options.items():
             if key not in OPTIONS:
                 raise GraphfuseError(f"{self.name}: unknown option '{key}' (known: {', '.join(sorted(OPTIONS))})")
@@ -66,7 +67,13 @@ class _Ekf:
             config = self.load_config(None)
         if config.gyro_bias != self.gyro_bias:
             config = EkfConfig(**{**config.__dict__, "gyro_bias": self.gyro_bias})
-        return RosFilter(config, self.name).run(inputs)
+        found = ""
+        if config.discover:
+            config, found = discover_inputs(config, inputs, self.name)
+        log = RosFilter(config, self.name).run(inputs)
+        if found:
+            log.meta.setdefault("notes", []).insert(0, found)
+        return log
 
 
 EKF = _Ekf("ekf", gyro_bias=False)

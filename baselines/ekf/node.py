@@ -18,6 +18,7 @@ during preparation, and states and innovations go into arrays allocated up front
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -44,6 +45,7 @@ from graphfuse.reasons import (
 )
 from graphfuse.recording import Recording, Topic
 from graphfuse.rl_params import KIND_VARIABLES, STATE_NAMES, RlParams, SensorParams
+from graphfuse.topics import ROLES, resolve_topic
 from graphfuse.transforms import TfTree, matrix_to_rpy, quat_to_matrix, rpy_to_matrix
 
 KIND_TYPES = {"odom": ODOM, "imu": IMU, "pose": POSE_COV, "twist": TWIST_COV}
@@ -67,6 +69,7 @@ class EkfConfig:
     max_speed: float = PHYSICAL.max_speed               # m/s, twist vx vy vz
     max_angular_rate: float = PHYSICAL.max_angular_rate  # rad/s
     max_acceleration: float = PHYSICAL.max_acceleration  # m/s^2
+    discover: bool = False          # no config was given: the default sensor set on the bag's own topics and frames
 
 
 @dataclass
@@ -115,6 +118,45 @@ def _quat_ok(q: np.ndarray) -> np.ndarray:
     return np.isfinite(n) & (n > 1e-6)
 
 
+DEFAULT_CONFIG_NAME = "sim_rover.yaml"      # baselines/ekf/configs/: what `load_config(None)` reads
+
+
+# ------------------------------------------------------------------------------------------------------------
+def discover_inputs(cfg: EkfConfig, inputs: Recording, name: str) -> tuple[EkfConfig, str]:
+    """Without a config: each default sensor whose topic the bag lacks takes the bag's topic of its role (the one
+    resolver; several candidates stop with their names), and the frames come from the wheel odometry's header
+    (frame_id -> child_frame_id) as the bag names them. Returns the config and one line saying what is used."""
+    p = cfg.params
+    roles = {"odom": "odom", "imu": "imu"}
+    sensors, said = [], []
+    for s in p.sensors:
+        if s.topic in inputs.topics or s.kind not in roles:
+            sensors.append(s)
+            said.append(f"{s.name} {s.topic}")
+            continue
+        topic = resolve_topic(inputs, roles[s.kind], where=name, option=f"--config (a robot_localization YAML "
+                              f"naming {s.name})", required=False)
+        if topic is None:
+            said.append(f"{s.name} none (no {ROLES[roles[s.kind]]} in the bag)")
+            continue
+        sensors.append(dataclasses.replace(s, topic=topic))
+        said.append(f"{s.name} {topic}")
+    frames = {}
+    wheel = next((inputs[s.topic] for s in sensors if s.kind == "odom" and len(inputs[s.topic])), None)
+    if wheel is not None:
+        parent, child = str(wheel.frame_id[0]), str(wheel["child_frame_id"][0])
+        if child and child != p.base_link_frame:
+            frames["base_link_frame"] = child
+        if parent and parent != p.odom_frame:
+            frames["odom_frame"] = parent
+            if p.world_frame == p.odom_frame:
+                frames["world_frame"] = parent
+    params = dataclasses.replace(p, sensors=sensors, **frames)
+    line = (f"no --config: the default sensor set (configs/{DEFAULT_CONFIG_NAME}) on the bag's topics: "
+            f"{', '.join(said)}; frames {params.world_frame} -> {params.base_link_frame}")
+    return dataclasses.replace(cfg, params=params, discover=False), line
+
+
 # ------------------------------------------------------------------------------------------------------------
 class RosFilter:
     """Prepare, then replay. One instance per run (holds the diagnostics of that run)."""
@@ -126,6 +168,7 @@ class RosFilter:
         self.n = N_BASE + (3 if config.gyro_bias else 0)
         self.diag = DiagnosticRecorder()
         self.parts: list[Part] = []
+        self.absent: list[str] = []          # configured sensors whose topic the bag lacks
 
     # ---------------------------------------------------------------- preparation
     def _tf(self, tree: TfTree, target: str, frames: np.ndarray, what: str) -> dict[str, np.ndarray]:
@@ -259,6 +302,7 @@ class RosFilter:
             if topic is None:
                 self.diag.add(inputs.start_ns, ERROR, s.name, f"{s.name}: topic {s.topic} is not in the input; "
                               f"the sensor is not fused")
+                self.absent.append(f"{s.name} ({s.topic})")
                 continue
             if topic.msgtype != KIND_TYPES[s.kind]:
                 self.diag.add(inputs.start_ns, ERROR, s.name, f"{s.name}: topic {s.topic} is {topic.msgtype}, "
@@ -568,6 +612,7 @@ class RosFilter:
                                       "threshold": part.threshold if math.isfinite(part.threshold) else None}
                           for part in self.parts},
                 "frequency": p.frequency, "two_d_mode": p.two_d_mode,
-                "imu_variance_scale": self.cfg.imu_variance_scale, "gyro_bias": self.cfg.gyro_bias}
+                "imu_variance_scale": self.cfg.imu_variance_scale, "gyro_bias": self.cfg.gyro_bias,
+                "absent_sensors": self.absent}
         return EstimateLog(self.name, p.world_frame, p.base_link_frame, states, table, self.diag.build(),
                            None, meta)

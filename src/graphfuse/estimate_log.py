@@ -141,6 +141,22 @@ class DiagnosticTable:
     def __len__(self) -> int:
         return int(self.t.shape[0])
 
+    def grouped(self, min_level: int = WARN, first: int = 3) -> list[tuple[Level, str, int, list[str]]]:
+        """What happened, by kind: (level, source, count, the first `first` distinct messages) per level and
+        source at or above `min_level`, errors first, then in the order they first happened."""
+        groups: dict[tuple[int, str], list] = {}
+        for i in np.argsort(self.t, kind="stable"):
+            lvl = int(self.level[i])
+            if lvl < min_level:
+                continue
+            g = groups.setdefault((lvl, str(self.source[i])), [0, []])
+            g[0] += 1
+            msg = str(self.message[i])
+            if len(g[1]) < first and msg not in g[1]:
+                g[1].append(msg)
+        order = sorted(groups, key=lambda k: -k[0])          # stable: first-happened order within a level
+        return [(Level(k[0]), k[1], groups[k][0], groups[k][1]) for k in order]
+
 
 class DiagnosticRecorder:
     """The one diagnostic sink: rows (t, level, source, message). In a log t is the header stamp in ns; a smoother
