@@ -1,5 +1,6 @@
 """graphfuse check BAG [--config ekf.yaml] [--json] [--strict]: the input-contract report, before fusing.
 
+`graphfuse check --list` prints the rules instead: each with its codes, what it measures and its thresholds.
 Exit status: 0 clean, 1 warnings (only with --strict), 2 errors (or a bag that cannot be read).
 """
 from __future__ import annotations
@@ -8,8 +9,11 @@ import json
 import textwrap
 
 from graphfuse.atomic import atomic_write_text
-from graphfuse.contracts import CheckReport, check_recording
+from graphfuse.contracts import LIMITS, RULES, CheckLimits, CheckReport, Rule, check_recording
+from graphfuse.contracts.checker import with_overrides
+from graphfuse.errors import GraphfuseError
 from graphfuse.io.bag import read_bag
+from graphfuse.limits import PHYSICAL
 
 _MARK = {"error": "ERROR", "warn": "WARN", "ok": "ok"}
 
@@ -17,19 +21,27 @@ _MARK = {"error": "ERROR", "warn": "WARN", "ok": "ok"}
 def add_parser(sub) -> None:
     p = sub.add_parser("check", help="check a bag's input contracts (stamps, frames, covariances, TF, config)",
                        description=__doc__.splitlines()[0])
-    p.add_argument("bag", help="bag to check (ROS 1 .bag or rosbag2 folder)")
+    p.add_argument("bag", nargs="?", help="bag to check (ROS 1 .bag or rosbag2 folder)")
+    p.add_argument("--list", action="store_true",
+                   help="list every rule, in order, with its codes and thresholds, and exit (no bag needed)")
     p.add_argument("--config", help="robot_localization parameter YAML: also check the sensor configs")
     p.add_argument("--json", action="store_true", help="print the report as JSON instead of tables")
     p.add_argument("--strict", action="store_true", help="exit 1 when there are warnings")
-    p.add_argument("--timeout", type=float, default=0.5, metavar="S",
-                   help="report gaps between messages longer than S seconds (default 0.5)")
-    p.add_argument("--max-speed", type=float, default=5.0, metavar="M/S", help="plausible wheel speed limit")
+    p.add_argument("--timeout", type=float, metavar="S", help="report gaps between messages longer than S "
+                   f"seconds (default {LIMITS.gap_timeout_s:g}: CheckLimits.gap_timeout_s)")
+    p.add_argument("--max-speed", type=float, metavar="M/S", help="plausible wheel speed limit "
+                   f"(default {LIMITS.max_wheel_speed:g}: CheckLimits.max_wheel_speed)")
     p.add_argument("--quiet", action="store_true", help="tables: only warnings and errors")
     p.add_argument("-o", "--output", metavar="REPORT.json", help="also write the JSON report to this file")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    if args.list:
+        print(format_rules(RULES, with_overrides(LIMITS, timeout_s=args.timeout, max_wheel_speed=args.max_speed)))
+        return 0
+    if args.bag is None:
+        raise GraphfuseError("no bag to check: graphfuse check BAG, or graphfuse check --list for the rules")
     rl = None
     if args.config:
         from graphfuse.rl_params import load_rl_params
@@ -77,6 +89,33 @@ def format_report(report: CheckReport, quiet: bool = False, width: int = 110) ->
         lines += [" " * indent + w for w in wrapped[1:]]
     n_err, n_warn = len(report.errors), len(report.warnings)
     lines += ["", f"{n_err} error(s), {n_warn} warning(s), {len(report.findings) - n_err - n_warn} ok"]
+    return "\n".join(lines)
+
+
+def format_rules(rules: tuple[Rule, ...], limits: CheckLimits) -> str:
+    """Every rule in the order it runs: name, scope, what it measures, its codes and its thresholds (value and
+    unit from `limits`); then every threshold with the reason for its value."""
+    described = {name: (value, unit, why) for name, value, unit, why in limits.described()}
+    lines = [f"graphfuse check: {len(rules)} rules, in the order they run", ""]
+    for i, r in enumerate(rules, 1):
+        scope = ["per topic" + (f" ({', '.join(t.split('/')[-1] for t in r.types)})" if r.types else "")
+                 if r.per_topic else "whole bag"]
+        if r.needs_config:
+            scope.append("with --config")
+        lines.append(f"{i:2d}. {r.name}  [{', '.join(scope)}]")
+        lines += [f"      {w}" for w in textwrap.wrap(r.measures, 100)]
+        lines += textwrap.wrap(f"codes: {', '.join(r.codes)}", 106, initial_indent=" " * 6,
+                               subsequent_indent=" " * 13)
+        for name in r.limits:
+            value, unit, _ = described[name]
+            lines.append(f"      limit: {name} = {value:g} {unit}")
+        for name, unit in r.physical:
+            lines.append(f"      limit: PHYSICAL.{name} = {getattr(PHYSICAL, name):g} {unit} (graphfuse.limits, "
+                         f"shared with the estimators)")
+    lines += ["", "Thresholds (graphfuse.contracts.limits.CheckLimits):"]
+    for name, (value, unit, why) in described.items():
+        lines.append(f"  {name} = {value:g} {unit}")
+        lines += [f"      {w}" for w in textwrap.wrap(why, 100)]
     return "\n".join(lines)
 
 

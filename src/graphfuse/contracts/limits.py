@@ -41,9 +41,9 @@ class CheckLimits:
     cov_relative_tolerance: float = _limit(
         1e-9, "x largest entry", "asymmetry and negative eigenvalues smaller than this are float rounding")
     quaternion_zero_norm: float = _limit(
-        1e-6, "1", "a quaternion shorter than this is all zeros (a driver that never sets orientation)")
+        1e-6, "norm", "a quaternion shorter than this is all zeros (a driver that never sets orientation)")
     quaternion_norm_tolerance: float = _limit(
-        1e-3, "1", "| |q| - 1 | beyond this is not float32 rounding: the quaternion is not a rotation")
+        1e-3, "norm", "| |q| - 1 | beyond this is not float32 rounding: the quaternion is not a rotation")
 
     # ---- outlier spikes ---------------------------------------------------------------------------------------
     spike_sigmas: float = _limit(
@@ -144,7 +144,7 @@ class CheckLimits:
 
     # ---- TF ownership ----------------------------------------------------------------------------------------------
     tf_min_quaternion_norm: float = _limit(
-        1e-9, "1", "a TF rotation shorter than this has no yaw: the transform joins no publisher track")
+        1e-9, "norm", "a TF rotation shorter than this has no yaw: the transform joins no publisher track")
     tf_track_position_tolerance: float = _limit(
         0.01, "m", "a transform within this of a track's constant-velocity prediction continues that publisher")
     tf_track_yaw_tolerance: float = _limit(
