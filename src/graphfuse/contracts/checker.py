@@ -65,7 +65,8 @@ def check_recording(rec: Recording, rl_params=None, timeout_s: float | None = No
     sensor configs too. Never raises on bad data: everything it finds is a finding.
 
     The thresholds are `limits` (default LIMITS); timeout_s, max_wheel_speed and max_wheel_yaw_rate, when given,
-    replace its gap_timeout_s, max_wheel_speed and max_wheel_yaw_rate (the CLI's --timeout and --max-speed)."""
+    replace its gap_timeout_s, max_wheel_speed and max_wheel_yaw_rate (the CLI's --timeout and --max-speed).
+    `rules` are the rules to run, in order (default RULES, e.g. a subset to try one rule alone)."""
     limits = with_overrides(limits or LIMITS, timeout_s=timeout_s, max_wheel_speed=max_wheel_speed,
                             max_wheel_yaw_rate=max_wheel_yaw_rate)
     report = CheckReport(source=str(rec.metadata.get("source", "")))
