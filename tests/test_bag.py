@@ -40,10 +40,10 @@ def test_same_scenario_and_seed_give_identical_bytes(tmp_path):
     write_bag(simulate(sc), tmp_path / "two" / "bag")
     write_bag(simulate(sc, seed=99), tmp_path / "three" / "bag")
     files = sorted(p.name for p in (tmp_path / "one" / "bag").iterdir())
-    assert files == ["bag.mcap", "metadata.yaml"]
+    assert files == ["bag_0.mcap", "metadata.yaml"]
     for f in files:
         assert (tmp_path / "one" / "bag" / f).read_bytes() == (tmp_path / "two" / "bag" / f).read_bytes()
-    assert (tmp_path / "one" / "bag" / "bag.mcap").read_bytes() != (tmp_path / "three" / "bag" / "bag.mcap").read_bytes()
+    assert (tmp_path / "one" / "bag" / "bag_0.mcap").read_bytes() != (tmp_path / "three" / "bag" / "bag_0.mcap").read_bytes()
 
 
 def test_vectorised_cdr_matches_rosbags_serializer(simulated):

@@ -73,3 +73,26 @@ def test_console_script_is_installed():
         pytest.skip("graphfuse console script not on this interpreter's bin (not an installed venv)")
     res = subprocess.run([str(exe), "--help"], capture_output=True, text=True)
     assert res.returncode == 0 and "simulate" in res.stdout
+
+
+def test_a_scenario_name_works_where_a_path_does_and_help_lists_the_names(tmp_path, capsys):
+    """Before: `graphfuse simulate loop` failed while `graphfuse run default` accepted a name."""
+    from graphfuse.cli import build_parser, main
+    assert main(["simulate", "straight_turn_straight", "-o", str(tmp_path / "s")]) == 0
+    assert (tmp_path / "s" / "metadata.yaml").is_file()
+    assert main(["simulate", "no_such", "-o", str(tmp_path / "t")]) == 2
+    assert "names: corridor" in capsys.readouterr().err
+    text = build_parser().format_help() + build_parser()._subparsers._group_actions[0].choices["estimate"].format_help()
+    assert "smoother-fixed-lag" in text and "amcl" in text
+
+
+def test_a_closed_pipe_ends_quietly(tmp_path):
+    """Before: `graphfuse info ... | head` printed a BrokenPipeError traceback."""
+    from graphfuse.io.bag import write_bag
+    from graphfuse.sim import load_scenario, simulate
+    write_bag(simulate(load_scenario(scenario_path("straight_turn_straight"))), tmp_path / "b")
+    proc = subprocess.Popen([sys.executable, "-m", "graphfuse", "info", str(tmp_path / "b")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()                       # the reader is gone before the first line
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 141 and "Traceback" not in err, err

@@ -85,8 +85,13 @@ def test_missing_topic_is_a_diagnostic(clean):
     rec = clean.copy()
     del rec.topics["/imu/data"]
     log = EKF.run(rec, EKF.load_config(None))
-    assert "topic /imu/data is not in the input" in _messages(log)
+    assert "imu0: the bag has no sensor_msgs/msg/Imu topic: running without it" in _messages(log)
     assert len(log.states) > 1000
+    # a config that names the topic: an error, and the sensor is listed as absent (the CLI exits 3)
+    from baselines.ekf import DEFAULT_CONFIG
+    log = EKF.run(rec, EKF.load_config(str(DEFAULT_CONFIG)))
+    assert "topic /imu/data is not in the input" in _messages(log)
+    assert log.meta["absent_sensors"] == ["imu0 (/imu/data)"]
 
 
 @pytest.mark.parametrize("text, match", [

@@ -77,7 +77,7 @@ def test_bag_and_log_are_written_as_one_set(tmp_path, monkeypatch):
     del rec.topics["/scan"]
     bag = tmp_path / "in.mcap"
     write_bag(rec, bag)
-    out = tmp_path / "out.mcap"
+    out = tmp_path / "out"                                  # a rosbag2 folder (out/out_0.mcap)
     assert main(["estimate", "ekf", str(bag), "-o", str(out)]) == 0
     old_log = (tmp_path / "out.npz").read_bytes()
     old_meta = (out / "metadata.yaml").read_bytes()

@@ -58,11 +58,17 @@ def topic_digest(topic) -> str:
 
 
 def bag_digest(folder) -> str:
+    """The folder's files as the reference's writer named them (<folder>.mcap; since then ROS 2's <name>_0.mcap):
+    the bytes of the MCAP and of metadata.yaml are what is compared."""
     h = hashlib.sha256()
-    for f in sorted(folder.rglob("*")):
+    renamed = {f"{folder.name}_0.mcap": f"{folder.name}.mcap"}
+    for f in sorted(folder.rglob("*"), key=lambda f: renamed.get(f.name, f.name)):
         if f.is_file():
-            h.update(f.name.encode())
-            h.update(f.read_bytes())
+            h.update(renamed.get(f.name, f.name).encode())
+            data = f.read_bytes()
+            for new, old in renamed.items():
+                data = data.replace(new.encode(), old.encode()) if f.name == "metadata.yaml" else data
+            h.update(data)
     return h.hexdigest()[:16]
 
 

@@ -38,6 +38,7 @@ def renamed(rec: Recording) -> Recording:
 @pytest.fixture(scope="module")
 def user_bag(tmp_path_factory):
     rec = renamed(simulate(load_scenario(scenario_path("straight_turn_straight"))))
+    del rec.topics["/map"]                 # the map comes from a map server's file, as on most robots
     path = tmp_path_factory.mktemp("user") / "my_robot"
     write_bag(rec.split_truth()[0], path)
     return path
@@ -96,3 +97,53 @@ def test_warnings_are_shown_grouped_by_source_not_only_counted(user_bag, tmp_pat
     err = capsys.readouterr().err
     assert "smoother: WARN /imu:" in err and "imu data missing from t=" in err
     assert main(["estimate", "smoother", str(tmp_path / "gap"), "-o", str(tmp_path / "s"), "--strict"]) == 1
+
+
+@pytest.mark.parametrize("name", ["smoother", "smoother-scan"])
+def test_the_smoothers_find_the_bags_topics_and_a_slow_laser_off_the_keyframe_grid(user_bag, tmp_path, capsys, name):
+    """Before: smoother-scan on a 5 Hz laser 31 ms off the 10 Hz keyframe grid used 0 scan factors (beyond the
+    20 ms max_offset) and said nothing. Now each keyframe takes the nearest scan within half a keyframe interval,
+    and matches chain from the last keyframe that has a scan."""
+    out = tmp_path / "est"
+    assert main(["estimate", name, str(user_bag), "-o", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "using odom topic /odom" in err and "using imu topic /imu" in err
+    log = EstimateLog.load(out.parent / (out.name + ".npz"))
+    assert len(log.states) > 300 and np.all(np.isfinite(log.states.pose))
+    if name == "smoother-scan":
+        assert "using scan topic /scan" in err
+        assert log.meta["scan"]["factors"] > 100, log.meta["scan"]
+        assert "gave no scan factor" not in err
+
+
+def test_amcl_takes_its_map_from_the_command_line_and_the_bags_topics_and_frames(user_bag, tmp_path, capsys):
+    """Before: amcl said 'give one with the option map=<map.yaml>' but the CLI had no way to pass it."""
+    from baselines.amcl import OccupancyMap
+    assert main(["estimate", "amcl", str(user_bag), "-o", str(tmp_path / "none")]) == 2
+    assert "--set map=<map.yaml>" in capsys.readouterr().err
+    omap = OccupancyMap.from_scenario(load_scenario(scenario_path("straight_turn_straight")))
+    map_yaml = omap.save_yaml(tmp_path / "map.yaml")
+    out = tmp_path / "est"
+    assert main(["estimate", "amcl", str(user_bag), "--set", f"map={map_yaml}", "-o", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "odometry /odom, laser /scan; frames odom -> base_footprint" in err
+    log = EstimateLog.load(out.parent / (out.name + ".npz"))
+    assert len(log.states) > 100 and np.all(np.isfinite(log.states.pose)) and log.base_frame == "base_footprint"
+
+
+def test_outputs_are_named_like_ros2_and_a_single_mcap_is_read_back(user_bag, tmp_path, capsys):
+    """Before: `-o out.mcap` made a folder holding out.mcap.mcap. Now `-o NAME` writes NAME/NAME_0.mcap (as
+    `ros2 bag record -o` does) and `-o FILE.mcap` one MCAP file, which info, check and compare read."""
+    assert main(["estimate", "ekf", str(user_bag), "-o", str(tmp_path / "run1")]) == 0
+    assert sorted(p.name for p in (tmp_path / "run1").iterdir()) == ["metadata.yaml", "run1_0.mcap"]
+    assert main(["estimate", "ekf", str(user_bag), "-o", str(tmp_path / "run2.mcap")]) == 0
+    single = tmp_path / "run2.mcap"
+    assert single.is_file() and (tmp_path / "run2.npz").is_file()
+    assert main(["estimate", "ekf", str(user_bag), "-o", str(single)]) == 0       # an earlier output: replaced
+    capsys.readouterr()
+    assert main(["info", str(single)]) == 0
+    assert "/odometry/filtered" in capsys.readouterr().out
+    main(["check", str(single)])                  # its verdict is about an estimate bag; it must read it
+    assert "1733 messages, 50.0 Hz" in capsys.readouterr().out
+    assert main(["compare", str(tmp_path / "run1.npz"), str(tmp_path / "run2.npz"), "-o", str(tmp_path / "c.png")]) == 0
+    assert "Traceback" not in capsys.readouterr().err

@@ -15,7 +15,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from baselines.amcl.map import OccupancyMap
-from baselines.amcl.node import AmclConfig, AmclNode
+from baselines.amcl.node import AmclConfig, AmclNode, discover_inputs
 from baselines.amcl.params import AmclParams, load_params, parse_params
 from graphfuse.errors import GraphfuseError
 from graphfuse.estimate_log import EstimateLog
@@ -48,7 +48,7 @@ class _Amcl:
             merged.update(overrides)
             params = parse_params(merged, f"{src} + options")
             params.warnings = list(load_params(src).warnings) + params.warnings
-        cfg = AmclConfig(params, [parse_static_tf(t) for t in static_tf], source=str(src))
+        cfg = AmclConfig(params, [parse_static_tf(t) for t in static_tf], source=str(src), discover=path is None)
         res = options.get("map_resolution", 0.05)
         if isinstance(res, bool) or not isinstance(res, (int, float)) or not res > 0:
             raise GraphfuseError(f"{self.name}: option map_resolution: expected a number > 0 (metres), found {res!r}")
@@ -75,7 +75,13 @@ class _Amcl:
         """Replay `inputs` through the particle filter (pure: same inputs and config, same log)."""
         if config is None:
             config = self.load_config(None)
-        return AmclNode(config, self.name).run(inputs)
+        found = ""
+        if config.discover:
+            config, found = discover_inputs(config, inputs, self.name)
+        log = AmclNode(config, self.name).run(inputs)
+        if found:
+            log.meta.setdefault("notes", []).insert(0, found)
+        return log
 
 
 AMCL = _Amcl()

@@ -16,6 +16,7 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -38,6 +39,7 @@ from graphfuse.io.messages import ODOM, POSE_COV, SCAN
 from graphfuse.limits import PHYSICAL
 from graphfuse.reasons import BAD_QUATERNION, NONFINITE
 from graphfuse.recording import Recording, Topic
+from graphfuse.topics import resolve_topic
 from graphfuse.transforms import TfTree, matrix_to_rpy, quat_to_rpy
 
 UNOBSERVED_VAR = 1e6
@@ -52,6 +54,27 @@ class AmclConfig:
     omap: OccupancyMap | None = None                  # a map given by option (overrides the bag's /map)
     initial_pose: tuple | None = None                 # (x, y, yaw) option (overrides the YAML and /initialpose)
     source: str = ""                                  # the parameter file
+    discover: bool = False                            # no parameter file given: topics and frames from the bag
+
+
+def discover_inputs(cfg: AmclConfig, inputs: Recording, name: str) -> tuple[AmclConfig, str]:
+    """Without a parameter file: the odometry and laser topics the bag has (the one resolver; several candidates
+    stop with their names) and the frames of the odometry's header. Returns the config and one line saying so."""
+    p = cfg.params
+    option = "--config (a nav2 amcl parameter file) or --set {}=..."
+    odom = p.odom_topic if p.odom_topic in inputs.topics else resolve_topic(
+        inputs, "odom", where=name, option=option.format("odom_topic"))
+    scan = _topic_name(p.scan_topic)
+    if scan not in inputs.topics:
+        scan = resolve_topic(inputs, "scan", where=name, option=option.format("scan_topic"))
+    changes = {"odom_topic": odom, "scan_topic": scan}
+    t = inputs[odom]
+    if len(t):
+        changes["odom_frame_id"], changes["base_frame_id"] = str(t.frame_id[0]), str(t["child_frame_id"][0])
+    params = dataclasses.replace(p, **changes)
+    line = (f"no --config: the default parameters on the bag's topics: odometry {odom}, laser {scan}; frames "
+            f"{params.odom_frame_id} -> {params.base_frame_id}")
+    return dataclasses.replace(cfg, params=params, discover=False), line
 
 
 def _topic_name(name: str) -> str:
@@ -81,7 +104,7 @@ class AmclNode:
         topic = _topic_name(self.p.map_topic)
         if topic not in inputs or len(inputs[topic]) == 0:
             raise GraphfuseError(f"{self.name}: no map: the bag has no {topic} (nav_msgs/OccupancyGrid) and no map "
-                                 f"was configured; give one with the option map=<map.yaml> or scenario=<file.toml>")
+                                 f"was configured; give one with --set map=<map.yaml> (or scenario=<file.toml>)")
         return OccupancyMap.from_topic(inputs[topic])
 
     def _tree(self, inputs: Recording) -> TfTree:

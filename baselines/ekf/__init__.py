@@ -67,10 +67,10 @@ class _Ekf:
             config = self.load_config(None)
         if config.gyro_bias != self.gyro_bias:
             config = EkfConfig(**{**config.__dict__, "gyro_bias": self.gyro_bias})
-        found = ""
+        found, missing = "", []
         if config.discover:
-            config, found = discover_inputs(config, inputs, self.name)
-        log = RosFilter(config, self.name).run(inputs)
+            config, found, missing = discover_inputs(config, inputs, self.name)
+        log = RosFilter(config, self.name, missing).run(inputs)
         if found:
             log.meta.setdefault("notes", []).insert(0, found)
         return log

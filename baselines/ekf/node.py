@@ -122,13 +122,14 @@ DEFAULT_CONFIG_NAME = "sim_rover.yaml"      # baselines/ekf/configs/: what `load
 
 
 # ------------------------------------------------------------------------------------------------------------
-def discover_inputs(cfg: EkfConfig, inputs: Recording, name: str) -> tuple[EkfConfig, str]:
+def discover_inputs(cfg: EkfConfig, inputs: Recording, name: str) -> tuple[EkfConfig, str, list[str]]:
     """Without a config: each default sensor whose topic the bag lacks takes the bag's topic of its role (the one
     resolver; several candidates stop with their names), and the frames come from the wheel odometry's header
-    (frame_id -> child_frame_id) as the bag names them. Returns the config and one line saying what is used."""
+    (frame_id -> child_frame_id) as the bag names them. Returns the config, one line saying what is used, and a
+    warning per default sensor the bag has no topic for."""
     p = cfg.params
     roles = {"odom": "odom", "imu": "imu"}
-    sensors, said = [], []
+    sensors, said, missing = [], [], []
     for s in p.sensors:
         if s.topic in inputs.topics or s.kind not in roles:
             sensors.append(s)
@@ -138,6 +139,7 @@ def discover_inputs(cfg: EkfConfig, inputs: Recording, name: str) -> tuple[EkfCo
                               f"naming {s.name})", required=False)
         if topic is None:
             said.append(f"{s.name} none (no {ROLES[roles[s.kind]]} in the bag)")
+            missing.append(f"{s.name}: the bag has no {ROLES[roles[s.kind]]} topic: running without it")
             continue
         sensors.append(dataclasses.replace(s, topic=topic))
         said.append(f"{s.name} {topic}")
@@ -154,14 +156,15 @@ def discover_inputs(cfg: EkfConfig, inputs: Recording, name: str) -> tuple[EkfCo
     params = dataclasses.replace(p, sensors=sensors, **frames)
     line = (f"no --config: the default sensor set (configs/{DEFAULT_CONFIG_NAME}) on the bag's topics: "
             f"{', '.join(said)}; frames {params.world_frame} -> {params.base_link_frame}")
-    return dataclasses.replace(cfg, params=params, discover=False), line
+    return dataclasses.replace(cfg, params=params, discover=False), line, missing
 
 
 # ------------------------------------------------------------------------------------------------------------
 class RosFilter:
     """Prepare, then replay. One instance per run (holds the diagnostics of that run)."""
 
-    def __init__(self, config: EkfConfig, estimator_name: str):
+    def __init__(self, config: EkfConfig, estimator_name: str, warnings=()):
+        self.warnings = list(warnings)     # said before the run, e.g. a default sensor the bag has no topic for
         self.cfg = config
         self.p = config.params
         self.name = estimator_name
@@ -444,6 +447,8 @@ class RosFilter:
         t_start = int(inputs.start_ns)
         for w in p.warnings:
             self.diag.add(t_start, WARN, "config", w)
+        for w in self.warnings:
+            self.diag.add(t_start, WARN, w.split(":", 1)[0], w)
         if p.smooth_lagged_data:
             self.diag.add(t_start, WARN, "config", "smooth_lagged_data is not implemented: late measurements are "
                                                     "fused at the current state without rewinding")

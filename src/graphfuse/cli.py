@@ -68,6 +68,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"graphfuse {args.command}: interrupted; finished outputs were kept, nothing half-written", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader went away (`graphfuse info x | head`): nothing more to say, and no traceback at exit
+        import os
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except (OSError, MemoryError) as e:
         print(f"graphfuse {args.command}: error: {one_line(e)}", file=sys.stderr)
         return 2

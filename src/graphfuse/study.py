@@ -261,6 +261,31 @@ def find_default_study() -> Path:
     raise GraphfuseError(f"no default study: {DEFAULT_STUDY} is neither in {Path.cwd()} nor in {REPO_ROOT}")
 
 
+def named_toml(arg: str, kind: str) -> Path:
+    """A scenario or study given as a file or by name: `loop` -> scenarios/loop.toml, `default` ->
+    scenarios/study_default.toml, looked up in the current folder, then in the repository's."""
+    p = Path(arg)
+    if p.is_file():
+        return p
+    patterns = ("study_{}.toml", "{}.toml") if kind == "study" else ("{}.toml",)
+    for base in (Path.cwd(), REPO_ROOT):
+        for pattern in patterns:
+            cand = base / "scenarios" / pattern.format(arg)
+            if cand.is_file():
+                return cand
+    names = ", ".join(toml_names(kind)) or "none"
+    raise GraphfuseError(f"no {kind} '{arg}': not a file, and no scenarios/{patterns[0].format(arg)} (names: {names})")
+
+
+def toml_names(kind: str) -> list[str]:
+    """The scenario (or study) names the repository ships, for --help and errors."""
+    folder = REPO_ROOT / "scenarios"
+    files = sorted(folder.glob("*.toml")) if folder.is_dir() else []
+    if kind == "study":
+        return [f.stem[len("study_"):] for f in files if f.stem.startswith("study_")]
+    return [f.stem for f in files if not f.stem.startswith("study_")]
+
+
 # --------------------------------------------------------------------------------------------- hashing
 def _sha(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()

@@ -21,8 +21,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--static-tf", action="append", default=[], metavar="'X Y Z YAW PITCH ROLL PARENT CHILD'",
                    help="a static transform the bag lacks (static_transform_publisher's order); repeatable")
     p.add_argument("--static-tf-file", help="a file of such lines ('#' starts a comment)")
-    p.add_argument("-o", "--output", required=True, help="output bag path (rosbag2 MCAP folder); the log goes "
-                                                          "to the same name with .npz")
+    p.add_argument("-o", "--output", required=True, help="output: NAME writes the rosbag2 folder NAME/ with "
+                                                          "NAME_0.mcap (as ros2 bag record -o does); FILE.mcap writes "
+                                                          "that one MCAP file (Foxglove opens it); the log goes to "
+                                                          "the same name with .npz")
     p.add_argument("--force", action="store_true", help="replace an existing output that is not a previous "
                                                         "estimate bag (never the input)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="options",
@@ -66,9 +68,19 @@ class NoEstimate(GraphfuseError):
 
 
 def _is_estimate_bag(path: Path) -> bool:
-    """A rosbag2 folder that holds /odometry/filtered: what an earlier `graphfuse estimate` wrote."""
+    """A rosbag2 folder or an MCAP file that holds /odometry/filtered: what an earlier `graphfuse estimate`
+    wrote."""
     meta = path / "metadata.yaml"
-    return path.is_dir() and meta.is_file() and "/odometry/filtered" in meta.read_text(errors="replace")
+    if path.is_dir():
+        return meta.is_file() and "/odometry/filtered" in meta.read_text(errors="replace")
+    if path.is_file() and path.suffix == ".mcap":
+        try:
+            from rosbags.rosbag2 import Reader
+            with Reader(path) as r:
+                return any(c.topic == "/odometry/filtered" for c in r.connections)
+        except Exception:
+            return False
+    return False
 
 
 def _static_tf_lines(args) -> list[str]:
@@ -128,7 +140,7 @@ def run(args) -> int:
         raise NoEstimate(f"{args.estimator} produced non-finite states from {args.bag}; nothing written{why}")
     inputs, _ = recording.split_truth()
     with atomic_set(out, npz) as (staged_bag, staged_npz):     # the bag and its log land together or not at all
-        write_estimate_bag(log, staged_bag, inputs)
+        write_estimate_bag(log, staged_bag, inputs, single_file=out.suffix == ".mcap")
         log.save(staged_npz)
     errors = int(np.sum(log.diagnostics.level >= 2))
     warns = int(np.sum(log.diagnostics.level == 1))

@@ -10,9 +10,10 @@ from graphfuse.progress import Progress
 
 
 def add_parser(sub) -> None:
+    from graphfuse.study import toml_names
     p = sub.add_parser("run", help="run a study: scenarios x faults x estimators, then its summary and report")
     p.add_argument("study", nargs="?", default=None,
-                   help="study file or name (e.g. 'default' for scenarios/study_default.toml); default: the default study")
+                   help="study file or name (" + ", ".join(toml_names("study")) + "); default: the default study")
     p.add_argument("--results", default="results", help="results root (default: results); output in RESULTS/<study>/")
     p.add_argument("--workers", type=int, default=None, help="local worker processes (default: the study's, 2)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
@@ -23,17 +24,8 @@ def add_parser(sub) -> None:
 
 
 def resolve_study(arg: str | None) -> Path:
-    from graphfuse.study import REPO_ROOT, find_default_study
-    if arg is None:
-        return find_default_study()
-    p = Path(arg)
-    if p.is_file():
-        return p
-    for base in (Path.cwd(), REPO_ROOT):
-        for cand in (base / "scenarios" / f"study_{arg}.toml", base / "scenarios" / f"{arg}.toml"):
-            if cand.is_file():
-                return cand
-    raise GraphfuseError(f"no study '{arg}': not a file, and no scenarios/study_{arg}.toml")
+    from graphfuse.study import find_default_study, named_toml
+    return find_default_study() if arg is None else named_toml(arg, "study")
 
 
 def run(args) -> int:

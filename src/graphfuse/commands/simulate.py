@@ -11,8 +11,9 @@ from graphfuse.sim import load_scenario, simulate
 
 
 def add_parser(sub) -> None:
+    from graphfuse.study import toml_names
     p = sub.add_parser("simulate", help="simulate a scenario into a rosbag2 MCAP bag")
-    p.add_argument("scenario", help="scenario TOML file (see scenarios/)")
+    p.add_argument("scenario", help="scenario TOML file or name (" + ", ".join(toml_names("scenario")) + ")")
     p.add_argument("-o", "--output", required=True, help="output bag (a rosbag2 folder, e.g. out.mcap)")
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     p.add_argument("--force", action="store_true", help="replace an existing output that is not a bag")
@@ -20,8 +21,10 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    guard_outputs([Path(args.output)], [args.scenario], args.force)
-    sc = load_scenario(args.scenario)
+    from graphfuse.study import named_toml
+    scenario = named_toml(args.scenario, "scenario")
+    guard_outputs([Path(args.output)], [str(scenario)], args.force)
+    sc = load_scenario(scenario)
     rec = simulate(sc, seed=args.seed)
     bar = Progress(f"writing {args.output}", 1)
     path = write_bag(rec, args.output, progress=bar)

@@ -8,6 +8,7 @@ metadata's `custom_data` under the key "graphfuse" (JSON).
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +39,9 @@ def resolve_bag_path(path: str | Path) -> Path:
     if p.suffix in (".mcap", ".db3"):
         if (p.parent / "metadata.yaml").exists():
             return p.parent
-        raise GraphfuseError(f"{p}: a bare {p.suffix} file without its rosbag2 metadata.yaml is not supported; "
+        if p.suffix == ".mcap":
+            return p                    # a single MCAP file (Foxglove's, or `estimate -o x.mcap`)
+        raise GraphfuseError(f"{p}: a bare .db3 file without its rosbag2 metadata.yaml is not supported; "
                              f"give the rosbag2 folder")
     return p
 
@@ -121,52 +124,80 @@ class _closing:
         self.reader.close()
 
 
-def write_bag(recording: Recording, path: str | Path, progress=None) -> Path:
-    """Write every topic of `recording` to a rosbag2 MCAP folder at `path` (replaced atomically)."""
+def write_bag(recording: Recording, path: str | Path, progress=None, single_file: bool = False) -> Path:
+    """Write every topic of `recording` as ROS 2 does, replaced atomically: a rosbag2 folder `path` holding
+    `<name>_0.mcap` and metadata.yaml (`ros2 bag record -o x` writes x/x_0.mcap; a trailing .mcap is not repeated
+    inside), or with `single_file` the one MCAP file `path` (Foxglove opens it directly; graphfuse's own
+    metadata, kept in metadata.yaml, is not in it)."""
+    target = Path(path)
+    if single_file:
+        with atomic_path(target) as staged:
+            folder = _write_bag_folder(recording, staged.with_name(staged.name + ".bag"), progress)
+            os.replace(next(folder.glob("*.mcap")), staged)
+        return target
+    with atomic_path(target) as staged:
+        _write_bag_folder(recording, staged, progress)
+    return target
+
+
+def _write_bag_folder(recording: Recording, staged: Path, progress=None) -> Path:
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    target = Path(path)
     ts = _typestore()
     builder = MessageBuilder(ts)
     names = [n for n in recording.topics if len(recording.topics[n]) or recording.topics[n].msgtype]
     for n in names:
         if recording.topics[n].msgtype not in ROWS:
             raise GraphfuseError(f"cannot write topic {n}: unsupported type {recording.topics[n].msgtype}")
-    with atomic_path(target) as staged:
-        writer = Writer(staged, version=9, storage_plugin=StoragePlugin.MCAP)
-        if recording.metadata:
-            writer.set_custom_data(METADATA_KEY, json.dumps(recording.metadata, sort_keys=True, default=str))
-        writer.open()
-        conns = {}
-        for n in names:
-            topic = recording.topics[n]
-            qos = _latched_qos() if n in ("/tf_static", "/map") else ()   # both latched in ROS 2
-            conns[n] = writer.add_connection(n, topic.msgtype, typestore=ts, offered_qos_profiles=qos)
-        # Encode each topic (vectorised where the layout is fixed), then write in receive-time order
-        # (stable: topic order, then row order) so the bag is in log order.
-        recv, order_k, payload = [], [], []
-        for k, n in enumerate(names):
-            topic = recording.topics[n]
-            fast = encode_topic(topic)
-            if fast is not None:
-                recv.append(topic.recv)
-                payload.append(fast)
-            else:
-                pairs = list(builder.messages(topic))
-                recv.append(np.array([p[0] for p in pairs], np.int64))
-                payload.append([ts.serialize_cdr(p[1], topic.msgtype) for p in pairs])
-            order_k.append(np.full(len(payload[-1]), k))
-        recv_all = np.concatenate(recv) if recv else np.zeros(0, np.int64)
-        k_all = np.concatenate(order_k) if order_k else np.zeros(0, np.int64)
-        j_all = np.concatenate([np.arange(len(p)) for p in payload]) if payload else np.zeros(0, np.int64)
-        total = max(len(recv_all), 1)
-        for done, i in enumerate(np.lexsort((j_all, k_all, recv_all)), 1):
-            k = int(k_all[i])
-            writer.write(conns[names[k]], int(recv_all[i]), payload[k][j_all[i]])
-            if progress and done % 5000 == 0:
-                progress(done, total)
-        writer.close()
-    return target
+    writer = Writer(staged, version=9, storage_plugin=StoragePlugin.MCAP)
+    if recording.metadata:
+        writer.set_custom_data(METADATA_KEY, json.dumps(recording.metadata, sort_keys=True, default=str))
+    writer.open()
+    conns = {}
+    for n in names:
+        topic = recording.topics[n]
+        qos = _latched_qos() if n in ("/tf_static", "/map") else ()   # both latched in ROS 2
+        conns[n] = writer.add_connection(n, topic.msgtype, typestore=ts, offered_qos_profiles=qos)
+    # Encode each topic (vectorised where the layout is fixed), then write in receive-time order
+    # (stable: topic order, then row order) so the bag is in log order.
+    recv, order_k, payload = [], [], []
+    for k, n in enumerate(names):
+        topic = recording.topics[n]
+        fast = encode_topic(topic)
+        if fast is not None:
+            recv.append(topic.recv)
+            payload.append(fast)
+        else:
+            pairs = list(builder.messages(topic))
+            recv.append(np.array([p[0] for p in pairs], np.int64))
+            payload.append([ts.serialize_cdr(p[1], topic.msgtype) for p in pairs])
+        order_k.append(np.full(len(payload[-1]), k))
+    recv_all = np.concatenate(recv) if recv else np.zeros(0, np.int64)
+    k_all = np.concatenate(order_k) if order_k else np.zeros(0, np.int64)
+    j_all = np.concatenate([np.arange(len(p)) for p in payload]) if payload else np.zeros(0, np.int64)
+    total = max(len(recv_all), 1)
+    for done, i in enumerate(np.lexsort((j_all, k_all, recv_all)), 1):
+        k = int(k_all[i])
+        writer.write(conns[names[k]], int(recv_all[i]), payload[k][j_all[i]])
+        if progress and done % 5000 == 0:
+            progress(done, total)
+    writer.close()
+    _ros2_file_name(staged)
+    return staged
+
+
+def _ros2_file_name(folder: Path) -> None:
+    """rosbags names the file <folder>.mcap; ROS 2 names it <name>_0.mcap (the name without a .mcap suffix)."""
+    written = folder / f"{folder.name}.mcap"
+    name = folder.name[:-len(".mcap")] if folder.name.endswith(".mcap") else folder.name
+    wanted = folder / f"{name}_0.mcap"
+    if not written.is_file() or written == wanted:
+        return
+    os.replace(written, wanted)
+    meta = folder / "metadata.yaml"
+    text = meta.read_text()
+    meta.write_text(text.replace(f"- {written.name}\n", f"- {wanted.name}\n")
+                    .replace(f"path: {written.name}\n", f"path: {wanted.name}\n"))
 
 
 def _latched_qos():

@@ -72,8 +72,10 @@ def _hook_topics(log: EstimateLog) -> dict[str, Topic]:
     return dict(func(log))
 
 
-def write_estimate_bag(log: EstimateLog, path: str | Path, inputs: Recording | None = None) -> Path:
-    """Write the estimate bag (atomically). With `inputs`, its /tf_static is copied so the output stands alone."""
+def write_estimate_bag(log: EstimateLog, path: str | Path, inputs: Recording | None = None,
+                       single_file: bool = False) -> Path:
+    """Write the estimate bag (atomically): a rosbag2 folder, or one MCAP file with `single_file`. With `inputs`,
+    its /tf_static is copied so the output stands alone."""
     from graphfuse.io.bag import write_bag
 
     rec = estimate_log_to_recording(log)
@@ -82,4 +84,4 @@ def write_estimate_bag(log: EstimateLog, path: str | Path, inputs: Recording | N
             rec.topics["/tf_static"] = inputs["/tf_static"].copy()
         if inputs.metadata:
             rec.metadata["inputs"] = {k: v for k, v in inputs.metadata.items()}
-    return write_bag(rec, path)
+    return write_bag(rec, path, single_file=single_file)

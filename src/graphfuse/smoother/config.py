@@ -118,7 +118,9 @@ SCHEMA = {
         "enabled": B(False, help="scan-match factors between keyframes (the smoother-scan estimator sets it)"),
         "topic": S("", help="sensor_msgs/LaserScan topic; empty: the only one"),
         "every": I(1, min=1, max=100, help="a scan-match factor X(k-N) -> X(k) every N keyframes"),
-        "max_offset": F(0.02, min=0.0, max=1.0, help="s: largest scan-stamp to keyframe-time offset used"),
+        "max_offset": F(0.0, min=0.0, max=1.0, help="s: largest scan-stamp to keyframe-time offset used (0: half the "
+                                                    "keyframe interval, so a scan off the grid still finds its "
+                                                    "keyframe)"),
         "max_correspondence": F(0.5, min=0.01, max=10.0, help="m"),
         "degenerate_ratio": F(1e-2, min=0.0, max=1.0, help="Hessian eigenvalue ratio below which a direction "
                                                            "is unobservable"),

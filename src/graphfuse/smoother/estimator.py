@@ -157,6 +157,8 @@ class RoverSmoother:
         self.post = []
         if cfg["scan"]["enabled"]:
             self.scans = KeyframeScans(inputs, cfg, self.base, tf, self.t0, self.dlog)
+            self.notes.append(f"using scan topic {self.scans.name}: the scan nearest each keyframe within "
+                              f"{self.scans.max_offset * 1e3:.0f} ms")
             self.scan_source = ScanMatch(self.scans, cfg, self.wheel, self)
             if cfg["loop_closure"]["enabled"]:
                 if self.Backend.removes_factors and self.Backend.keeps_past and self.Backend.online:
@@ -428,6 +430,10 @@ class RoverSmoother:
                 "imu_steps_rejected": self.imu_source.rejections, "batch_keyframes_failing": len(failing),
                 "standstills": self.standstill.count,
                 "orientation_factors": self.orientation.used if self.orientation else 0}
+        if self.scan_source is not None and self.scan_source.stats["factors"] == 0:
+            self.dlog.add(self.t0, WARN, self.scans.name, f"{self.scans.name} gave no scan factor: "
+                          f"{self.scans.n_missing} keyframes had no scan within {self.scans.max_offset * 1e3:.0f} ms, "
+                          f"{self.scan_source.stats['failed']} matches failed; the estimate is wheels and IMU only")
         if self.scans is not None:
             meta["scan"] = {**self.scan_source.stats, "topic": self.scans.name, "matches": self.scans.n_matches,
                             "keyframes_without_scan": self.scans.n_missing,

@@ -62,7 +62,7 @@ class KeyframeScans:
         order = np.argsort(self.topic.stamp, kind="stable")
         self.order = order
         self.t = (self.topic.stamp[order] - t0) * 1e-9
-        self.max_offset = sc["max_offset"]
+        self.max_offset = sc["max_offset"] or 0.5 / cfg["keyframes"]["rate"]
         self.params = icp_params(sc)
         self.closure_params = icp_params(sc, max_correspondence=max(sc["max_correspondence"], 1.0),
                                          coarse_correspondence=1.5)
@@ -157,6 +157,9 @@ class DegeneracyReport:
             self.run = 0
 
 
+MAX_MATCH_SPAN_S = 0.5     # s: a longer laser gap restarts the chain (the wheel guess is too far for ICP)
+
+
 class ScanMatch:
     """Scan-match BetweenFactorPose3(X(k-N), X(k)) from 2D ICP every N keyframes, started from the step's guess.
     Innovation: the ICP increment minus the wheel increment over the same interval, S = both covariances."""
@@ -165,12 +168,22 @@ class ScanMatch:
         self.scans, self.cfg, self.sc, self.wheel, self.sm = scans, cfg, cfg["scan"], wheel, smoother
         self.degeneracy = DegeneracyReport(scans.name)
         self.stats = {"factors": 0, "failed": 0, "degenerate": 0}
+        self.anchor = 0                      # the keyframe the next match starts from (0 is attached first)
+        self.max_span = int(round(MAX_MATCH_SPAN_S * cfg["keyframes"]["rate"]))
 
     def step(self, s) -> None:
         sc, scans, k, n = self.sc, self.scans, s.k, self.sc["every"]
-        if not (scans.attach(k, s.b) and k % n == 0 and (k - n) in scans.points):
+        # Match against the last keyframe that holds a scan, at least `every` keyframes back: a laser slower than
+        # the keyframes (5 Hz against 10 Hz) leaves keyframes without a scan in between.
+        if not scans.attach(k, s.b):
             return
-        i = k - n
+        i = self.anchor
+        if i is None or i not in scans.points or k - i > max(n, self.max_span):
+            self.anchor = k
+            return
+        if k - i < n:
+            return
+        self.anchor = k
         res = scans.match(i, k, between(scans.pose2[i], planar(s.guess())))
         if not (np.all(np.isfinite(res.cov)) and res.fitness >= sc["min_fitness"]):
             self.stats["failed"] += 1
