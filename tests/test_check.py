@@ -17,7 +17,7 @@ from graphfuse.contracts import (check_recording, covariance_stats, estimate_tim
                                  mean_with_sigma, stamp_stats)
 from graphfuse.io.bag import write_bag
 from graphfuse.recording import Recording, Topic
-from graphfuse.rl_params import load_rl_params
+from graphfuse.io.rl_params import load_rl_params
 
 from conftest import scenario_path
 

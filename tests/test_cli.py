@@ -41,7 +41,7 @@ def test_simulate_then_info(tmp_path):
 
 def test_missing_file(tmp_path):
     assert_clean_error(graphfuse("info", tmp_path / "nope.bag"), "nope.bag", "no such bag")
-    assert_clean_error(graphfuse("simulate", tmp_path / "nope.toml", "-o", tmp_path / "x"), "nope.toml", "no such file")
+    assert_clean_error(graphfuse("simulate", tmp_path / "nope.toml", "-o", tmp_path / "x"), "nope.toml", "not a file")
     assert not (tmp_path / "x").exists()
 
 
@@ -53,7 +53,7 @@ def test_corrupt_and_truncated_bags(tmp_path):
     assert graphfuse("simulate", scenario_path("straight_turn_straight"), "-o", good).returncode == 0
     trunc = tmp_path / "trunc"
     shutil.copytree(good, trunc)
-    mcap = trunc / "good.mcap"
+    mcap = trunc / "good_0.mcap"                  # ROS 2 names the file <name>_0.mcap
     data = mcap.read_bytes()
     mcap.write_bytes(data[: len(data) // 2])
     assert_clean_error(graphfuse("info", trunc), "trunc", "corrupt")

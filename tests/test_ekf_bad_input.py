@@ -6,7 +6,7 @@ import pytest
 
 from baselines.ekf import EKF
 from graphfuse.errors import GraphfuseError
-from graphfuse.rl_params import load_rl_params
+from graphfuse.io.rl_params import load_rl_params
 from graphfuse.sim import load_scenario, simulate
 
 SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "straight_turn_straight.toml"

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import X
 
-from graphfuse.rl_params import parse_rl_params
+from graphfuse.io.rl_params import parse_rl_params
 from graphfuse.smoother import factors, health
 from graphfuse.smoother.config import load_smoother_config
 from graphfuse.smoother.inputs import ImuStream, WheelStream, measured_spread

@@ -13,7 +13,7 @@ from baselines.ekf.node import DEFAULT_CONFIG_NAME, EkfConfig, RosFilter, discov
 from graphfuse.errors import GraphfuseError
 from graphfuse.estimate_log import EstimateLog
 from graphfuse.recording import Recording
-from graphfuse.rl_params import load_rl_params
+from graphfuse.io.rl_params import load_rl_params
 from graphfuse.transforms import parse_static_tf
 
 CONFIGS = Path(__file__).parent / "configs"
@@ -30,6 +30,7 @@ OPTIONS = {
     "max_speed": "physical limit on a fused linear velocity, m/s (> 0)",
     "max_angular_rate": "physical limit on a fused angular rate, rad/s (> 0)",
     "max_acceleration": "physical limit on a fused linear acceleration, m/s^2 (> 0)",
+    "max_gyro_bias": "ekf+bias: a gyro-bias estimate beyond this is an ERROR diagnostic, rad/s (> 0)",
 }
 
 

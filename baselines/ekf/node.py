@@ -44,7 +44,7 @@ from graphfuse.reasons import (
     STAMP_BACKWARDS,
 )
 from graphfuse.recording import Recording, Topic
-from graphfuse.rl_params import KIND_VARIABLES, STATE_NAMES, RlParams, SensorParams
+from graphfuse.io.rl_params import KIND_VARIABLES, STATE_NAMES, RlParams, SensorParams
 from graphfuse.topics import ROLES, resolve_topic
 from graphfuse.transforms import TfTree, matrix_to_rpy, quat_to_matrix, rpy_to_matrix
 
@@ -69,6 +69,7 @@ class EkfConfig:
     max_speed: float = PHYSICAL.max_speed               # m/s, twist vx vy vz
     max_angular_rate: float = PHYSICAL.max_angular_rate  # rad/s
     max_acceleration: float = PHYSICAL.max_acceleration  # m/s^2
+    max_gyro_bias: float = PHYSICAL.max_gyro_bias        # rad/s: a bias estimate beyond it is an ERROR (not a drift)
     discover: bool = False          # no config was given: the default sensor set on the bag's own topics and frames
 
 
@@ -486,7 +487,7 @@ class RosFilter:
         initialized = False
         t_filter = None
         t_logged = None
-        n_bad = 0
+        n_bad, bias_said = 0, False
         in_timeout = False
         lag_warned: set[int] = set()
         ev_cycle, ev_stamp, ev_part, ev_row = (c.tolist() for c in events.T)
@@ -556,6 +557,14 @@ class RosFilter:
                         predict((t_filter - t_logged) * 1e-9)
                         if not np.isfinite(ekf.x).all():
                             continue
+                    if cfg.gyro_bias and not bias_said and np.abs(ekf.x[N_BASE:]).max() > cfg.max_gyro_bias:
+                        # no MEMS gyro drifts this far: the bias state is absorbing a disagreement between the
+                        # sensors (an odometry yaw-rate scale, a mount) and the yaw it gives is not to be trusted
+                        bias_said = True
+                        self.diag.add(tc, ERROR, "filter", f"gyro bias estimate "
+                                      f"{np.round(ekf.x[N_BASE:], 3).tolist()} rad/s at {t_filter * 1e-9:.3f} s is "
+                                      f"{beyond('', cfg.max_gyro_bias, 'rad/s').strip()}: the gyro and the other yaw "
+                                      f"sources disagree (`graphfuse check` compares their yaw rates)")
                     st_x[len(st_t)] = ekf.x
                     st_P[len(st_t)] = ekf.P
                     st_t.append(t_filter)

@@ -13,6 +13,8 @@ class PhysicalLimits:
     max_angular_rate: float = 35.0    # rad/s: 2000 deg/s, a MEMS gyro's largest full scale
     max_acceleration: float = 160.0   # m/s^2: 16 g, an accelerometer's usual largest full scale
     max_position: float = 1e6         # m: a pose this far from its frame's origin is corrupt, not a drive
+    max_gyro_bias: float = 0.1        # rad/s (5.7 deg/s): beyond a MEMS gyro's turn-on bias; an estimate this
+                                      #   large absorbs a disagreement between sensors, not a drift
 
 
 PHYSICAL = PhysicalLimits()

@@ -529,7 +529,7 @@ def run_job(job: Job) -> dict:
     from graphfuse.io.bag import read_bag
     from graphfuse.io.tum import write_states_tum
     from graphfuse.metrics import EvaluationOptions, evaluate
-    from graphfuse.rl_params import RlParams
+    from graphfuse.io.rl_params import RlParams
 
     t_job = time.perf_counter()
     record = JobRecord(job=JobInfo(job.key, job.study, job.scenario, job.scenario_path, job.seed, job.fault,

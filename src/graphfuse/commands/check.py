@@ -44,7 +44,7 @@ def run(args) -> int:
         raise GraphfuseError("no bag to check: graphfuse check BAG, or graphfuse check --list for the rules")
     rl = None
     if args.config:
-        from graphfuse.rl_params import load_rl_params
+        from graphfuse.io.rl_params import load_rl_params
         rl = load_rl_params(args.config)
     rec = read_bag(args.bag)
     report = check_recording(rec, rl_params=rl, timeout_s=args.timeout, max_wheel_speed=args.max_speed)

@@ -4,14 +4,15 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
+from graphfuse.estimate_log import Level
 from graphfuse.plain import to_plain
 
-LEVELS = ("ok", "warn", "error")
+LEVELS = tuple(level.word for level in Level)        # ("ok", "warn", "error"): the estimators' Level, as words
 
 
 @dataclass
 class Finding:
-    level: str          # "ok" | "warn" | "error"
+    level: str          # "ok" | "warn" | "error": Level.word
     topic: str          # "" for the whole bag
     code: str           # stable, e.g. "time-offset", "gap", "tf-owners"
     message: str
@@ -24,8 +25,12 @@ class CheckReport:
     findings: list[Finding] = field(default_factory=list)
     topics: dict[str, dict] = field(default_factory=dict)     # per-topic statistics (count, rate, jitter, ...)
 
-    def add(self, level: str, topic: str, code: str, message: str, **values) -> Finding:
-        f = Finding(level, topic, code, message, to_plain(values))
+    def add(self, level: str | Level, topic: str, code: str, message: str, **values) -> Finding:
+        """One finding; `level` is a Level or its word."""
+        word = level.word if isinstance(level, Level) else level
+        if word not in LEVELS:
+            raise ValueError(f"check level {level!r}: expected one of {', '.join(LEVELS)}")
+        f = Finding(word, topic, code, message, to_plain(values))
         self.findings.append(f)
         return f
 

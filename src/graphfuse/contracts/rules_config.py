@@ -9,7 +9,7 @@ import numpy as np
 from graphfuse.contracts.limits import scientific
 from graphfuse.contracts.rule import rule
 from graphfuse.io.messages import IMU, ODOM, POSE_COV, TWIST_COV
-from graphfuse.rl_params import KIND_VARIABLES, STATE_NAMES
+from graphfuse.io.rl_params import KIND_VARIABLES, STATE_NAMES
 
 if TYPE_CHECKING:
     from graphfuse.contracts.checker import _Context

@@ -37,7 +37,7 @@ from graphfuse.errors import GraphfuseError
 from graphfuse.estimate_log import (ERROR, OK, WARN, DiagnosticRecorder, EstimateLog, InnovationRecorder,
                                     StateTable)
 from graphfuse.recording import Recording
-from graphfuse.rl_params import load_rl_params
+from graphfuse.io.rl_params import load_rl_params
 from graphfuse.smoother import factors, health
 from graphfuse.smoother.backends import BACKENDS, latency_summary
 from graphfuse.config import load_toml

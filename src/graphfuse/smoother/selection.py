@@ -1,7 +1,7 @@
 """Which measurements the smoother fuses: read from robot_localization's parameter file when one is given, so
 the EKF and the smoother take the same evidence from the same YAML.
 
-From the YAML (graphfuse.rl_params): `odom0` and its `odom0_config` (vx, vy, vz, vyaw -> the wheel between
+From the YAML (graphfuse.io.rl_params): `odom0` and its `odom0_config` (vx, vy, vz, vyaw -> the wheel between
 factor's components; x, y, yaw -> the odometry pose increment between keyframes, i.e. fused differentially),
 `imu0` and `imu0_config` (roll, pitch, yaw -> orientation factors, absolute or `_differential`; angular
 velocity -> the gyro in preintegration; linear acceleration -> the accelerometer), `two_d_mode`,
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from graphfuse.rl_params import RlParams
+from graphfuse.io.rl_params import RlParams
 
 TWIST = ("vx", "vy", "vz", "vroll", "vpitch", "vyaw")
 POSE = ("x", "y", "z", "roll", "pitch", "yaw")
