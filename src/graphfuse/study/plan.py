@@ -1,0 +1,257 @@
+"""Planning a study: the code version and job keys (hashes of every input), `Job` / `BagJob` / `Plan`,
+`plan_study`, whether a job is up to date (`is_done`), and `write_plan` (results/<study>/study.json)."""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import importlib
+import importlib.util
+import json
+import os
+from dataclasses import asdict, dataclass
+from importlib.metadata import entry_points
+from pathlib import Path
+
+from graphfuse import registry
+from graphfuse.atomic import atomic_write_text
+from graphfuse.config import ConfigError
+from graphfuse.errors import GraphfuseError
+from graphfuse.plain import to_plain
+from graphfuse.study.spec import REPO_ROOT, EstimatorSpec, FaultCase, Study
+
+
+# --------------------------------------------------------------------------------------------- hashing
+def _sha(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _file_sha(path: str | None) -> str:
+    return _sha(Path(path).read_bytes()) if path else ""
+
+
+def _tree_hash(root: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and p.suffix in (".py", ".toml", ".yaml", ".yml", ".json") and "__pycache__" not in p.parts:
+            h.update(str(p.relative_to(root)).encode() + b"\0" + p.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+_CODE_CACHE: dict[str, str] = {}
+
+
+def code_version(entry: str = "") -> str:
+    """Hash of graphfuse's source files, and of the top-level package that holds the estimator `entry`."""
+    tops = ["graphfuse"]
+    if entry:
+        tops.append(entry.split(":")[0].split(".")[0])
+    parts = []
+    for top in sorted(set(tops)):
+        if top not in _CODE_CACHE:
+            spec = importlib.util.find_spec(top)
+            if spec is None:
+                _CODE_CACHE[top] = "missing"
+            elif spec.submodule_search_locations:
+                _CODE_CACHE[top] = _tree_hash(Path(list(spec.submodule_search_locations)[0]))
+            else:
+                _CODE_CACHE[top] = _file_sha(spec.origin)
+        parts.append(f"{top}={_CODE_CACHE[top]}")
+    return _sha(";".join(parts).encode())[:16]
+
+
+def _entry_of(name: str) -> str:
+    """The registered entry point ("module:attr") of an estimator, "" if it is not registered."""
+    for ep in entry_points(group=registry.GROUP):
+        if ep.name == name:
+            return ep.value
+    return ""
+
+
+def load_estimator(name: str, entry: str = ""):
+    """An estimator object: from `entry` ("module:attr") when given, else through the registry."""
+    if not entry:
+        return registry.get(name)
+    module, _, attr = entry.partition(":")
+    obj = importlib.import_module(module)
+    for part in attr.split(".") if attr else ():
+        obj = getattr(obj, part)
+    return obj
+
+
+# --------------------------------------------------------------------------------------------- jobs
+@dataclass(frozen=True)
+class BagJob:
+    scenario_path: str
+    seed: int
+    bag_path: str
+
+
+@dataclass(frozen=True)
+class Job:
+    study: str
+    scenario: str                 # scenario name (results folder)
+    scenario_path: str
+    seed: int
+    fault: str                    # case name (results folder)
+    inject: tuple                 # fault specs (dicts), applied in order
+    estimator: str
+    entry: str                    # "module:attr" or "" (registry)
+    config_path: str | None
+    options: tuple                # sorted (key, value) pairs
+    evaluation: tuple             # sorted (key, value) pairs of EvaluationOptions
+    out_dir: str
+    bag_path: str
+    key: str = ""
+
+    @property
+    def label(self) -> str:
+        return f"{self.scenario}/{self.fault}/{self.estimator}" + (f" seed {self.seed}" if self.seed else "")
+
+
+@dataclass
+class Plan:
+    study: Study
+    results_dir: Path
+    jobs: list[Job]
+    bags: list[BagJob]
+    notes: list[str]                        # estimators skipped, cases that do not apply
+    not_applicable: list[tuple[str, str]]   # (fault, estimator)
+    scenario_names: list[str]
+    estimators: list[str]
+
+
+def _scenario_name(path: str) -> str:
+    text = Path(path).read_text()
+    import tomllib
+    try:
+        name = tomllib.loads(text).get("name")
+    except tomllib.TOMLDecodeError:
+        name = None
+    return name if isinstance(name, str) and name else Path(path).stem
+
+
+def _scenario_seed(path: str) -> int:
+    from graphfuse.sim import load_scenario
+    return int(load_scenario(path)["seed"])
+
+
+def resolve_estimators(study: Study) -> tuple[list[str], dict[str, str], list[str]]:
+    """The estimators the study runs (names, their entries) and notes for the ones it skips."""
+    wanted = []
+    for n in study.estimators:
+        if n == "*":
+            wanted += [a for a in registry.available() if a not in wanted]
+        elif n not in wanted:
+            wanted.append(n)
+    wanted += [n for n, s in study.estimator_specs.items() if s.entry and n not in wanted and "*" in study.estimators]
+    names, entries, notes = [], {}, []
+    for n in wanted:
+        spec = study.estimator_specs.get(n)
+        entry = spec.entry if spec and spec.entry else ""
+        try:
+            load_estimator(n, entry)
+        except Exception as e:      # an estimator that cannot be imported is skipped, never fatal
+            notes.append(f"estimator '{n}' skipped: it could not be loaded ({type(e).__name__}: "
+                         f"{' '.join(str(e).split())})")
+            continue
+        names.append(n)
+        entries[n] = entry or _entry_of(n)
+    return names, entries, notes
+
+
+def plan_study(study: Study, results_root: str | Path = "results") -> Plan:
+    results_dir = Path(results_root).resolve() / study.name
+    names, entries, notes = resolve_estimators(study)
+    if not names:
+        raise GraphfuseError(f"{study.path}: no estimator to run" + (f" ({'; '.join(notes)})" if notes else ""))
+    jobs, bags, na = [], {}, []
+    scen_names = []
+    for sp in study.scenarios:
+        sname = _scenario_name(sp)
+        if sname in scen_names:
+            raise ConfigError(f"{study.path}: scenarios: two scenarios are named '{sname}'")
+        scen_names.append(sname)
+        seeds = study.seeds or [_scenario_seed(sp)]
+        for seed in seeds:
+            bag_key = _sha(f"{_file_sha(sp)}|{seed}|{code_version()}".encode())[:12]
+            bag = BagJob(sp, seed, str(results_dir / "bags" / f"{sname}-seed{seed}-{bag_key}.mcap"))
+            bags[bag.bag_path] = bag
+            for case in study.faults:
+                for est in names:
+                    base = study.estimator_specs.get(est) or EstimatorSpec(est)
+                    variant = case.variants.get(est)
+                    if not case.inject and case.variants and variant is None:
+                        if (case.name, est) not in na:
+                            na.append((case.name, est))
+                        continue
+                    config = (variant or {}).get("config") or base.config
+                    options = {k: _substitute(v, sp) for k, v in
+                               {**base.options, **(variant or {}).get("options", {})}.items()}
+                    seed_dir = "" if not study.seeds or len(seeds) == 1 else f"seed{seed}"
+                    out = results_dir / sname / case.name / est
+                    out = out / seed_dir if seed_dir else out
+                    job = Job(study.name, sname, sp, seed, case.name, tuple(case.inject), est, entries[est], config,
+                              tuple(sorted(options.items())), tuple(sorted(study.evaluation.items())), str(out),
+                              bag.bag_path)
+                    jobs.append(_with_key(job))
+    for f, e in na:
+        notes.append(f"case '{f}' does not apply to '{e}': it changes estimator configs and has no variant for it")
+    return Plan(study, results_dir, jobs, list(bags.values()), notes, na, scen_names, names)
+
+
+def _substitute(value, scenario_path: str):
+    """"{scenario}" in a string option is the job's scenario file (e.g. for a map drawn from its world)."""
+    return value.replace("{scenario}", scenario_path) if isinstance(value, str) else value
+
+
+def job_key(job: Job) -> str:
+    inputs = {"scenario": _file_sha(job.scenario_path), "seed": job.seed, "inject": list(job.inject),
+              "estimator": job.estimator, "entry": job.entry, "config": _file_sha(job.config_path),
+              "options": [list(p) for p in job.options], "evaluation": [list(p) for p in job.evaluation],
+              "code": code_version(job.entry)}
+    return _sha(json.dumps(inputs, sort_keys=True, default=str).encode())[:20]
+
+
+def _with_key(job: Job) -> Job:
+    return dataclasses.replace(job, key=job_key(job))
+
+
+def read_metrics(out_dir: str | Path) -> dict | None:
+    p = Path(out_dir) / "metrics.json"
+    try:
+        return json.loads(p.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def is_done(job: Job) -> bool:
+    m = read_metrics(job.out_dir)
+    return bool(m and m.get("status") == "ok" and m.get("job", {}).get("key") == job.key)
+
+
+# --------------------------------------------------------------------------------------------- study.json
+def _display_path(path: str) -> str:
+    """Relative to the repository when inside it, so a committed file does not carry one machine's paths."""
+    try:
+        return str(Path(path).resolve().relative_to(REPO_ROOT))
+    except ValueError:
+        return str(path)
+
+
+def _fault_json(f: FaultCase) -> dict:
+    d = asdict(f)
+    for v in d["variants"].values():
+        if v.get("config"):
+            v["config"] = _display_path(v["config"])
+    return d
+
+
+def write_plan(plan: Plan) -> None:
+    """results/<study>/study.json: what the study is, so `graphfuse report` and the summary need only the folder."""
+    data = {"name": plan.study.name, "file": _display_path(plan.study.path), "description": plan.study.description,
+            "scenarios": plan.scenario_names, "faults": [_fault_json(f) for f in plan.study.faults],
+            "estimators": plan.estimators, "notes": plan.notes,
+            "not_applicable": [list(p) for p in plan.not_applicable],
+            "jobs": [{"scenario": j.scenario, "seed": j.seed, "fault": j.fault, "estimator": j.estimator,
+                      "dir": os.path.relpath(j.out_dir, plan.results_dir), "key": j.key} for j in plan.jobs]}
+    atomic_write_text(plan.results_dir / "study.json", json.dumps(to_plain(data), indent=1, sort_keys=True))
