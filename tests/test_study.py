@@ -382,8 +382,11 @@ def test_a_renamed_metrics_field_fails_where_the_summary_declares_its_columns(mo
     renamed = dataclasses.make_dataclass(
         "Ate", [("rmse_m" if f.name == "rmse" else f.name, f.type, dataclasses.field(default=None))
                 for f in dataclasses.fields(metrics.Ate)])
-    renamed.__module__ = metrics.__name__          # its annotations resolve as the real one's do
-    monkeypatch.setattr(metrics, "Ate", renamed)
+    renamed.__module__ = metrics.Ate.__module__     # its annotations resolve as the real one's do
+    # TrajectoryMetrics' annotation "Ate" resolves in the module that defines TrajectoryMetrics
+    where = sys.modules[metrics.TrajectoryMetrics.__module__]
+    assert where.Ate is metrics.Ate
+    monkeypatch.setattr(where, "Ate", renamed)
     with pytest.raises(TypeError, match=r"'metrics.online.ate.rmse': Ate has no field 'rmse'"):
         summary.declared_paths()
     monkeypatch.undo()
