@@ -147,3 +147,23 @@ def test_outputs_are_named_like_ros2_and_a_single_mcap_is_read_back(user_bag, tm
     assert "1733 messages, 50.0 Hz" in capsys.readouterr().out
     assert main(["compare", str(tmp_path / "run1.npz"), str(tmp_path / "run2.npz"), "-o", str(tmp_path / "c.png")]) == 0
     assert "Traceback" not in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["ekf", "smoother", "amcl"])
+def test_the_estimators_feed_the_progress_bar_of_a_terminal(name):
+    """`estimate` shows a bar while the estimator runs (in a terminal; the loops only call progress.tick)."""
+    import io
+
+    from graphfuse import progress, registry
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+    rec = simulate(load_scenario(scenario_path("straight_turn_straight")))
+    screen = Terminal()
+    bar = progress.Progress(name, 1, stream=screen, min_interval=0.0)
+    with progress.reporting(bar):
+        registry.run_estimator(name, rec, registry.get(name).load_config(None))
+    shown = screen.getvalue()
+    assert "%" in shown and f"\r{name} [" in shown
+    assert progress._current is None                   # the bar is the command's only while it runs

@@ -25,6 +25,7 @@ import numpy as np
 from baselines.amcl import filter as pf
 from baselines.amcl.map import OccupancyMap
 from baselines.amcl.params import AmclParams
+from graphfuse import progress
 from graphfuse.errors import GraphfuseError
 from graphfuse.estimate_log import (
     ERROR,
@@ -258,7 +259,9 @@ class AmclNode:
         skipped = 0
         n_bad, good = 0, None
         order = np.argsort(scans.stamp, kind="stable")
-        for i in order.tolist():
+        for n_done, i in enumerate(order.tolist()):
+            if n_done % 50 == 0:
+                progress.tick(n_done, len(order))
             ts = int(scans.stamp[i])
             if ts < ot[0] or ts > ot[-1]:
                 skipped += 1

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from baselines.ekf.filter import N_BASE, Ekf, MeasurementModel
+from graphfuse import progress
 from graphfuse.errors import GraphfuseError
 from graphfuse.estimate_log import (
     ERROR,
@@ -493,6 +494,8 @@ class RosFilter:
         ev_cycle, ev_stamp, ev_part, ev_row = (c.tolist() for c in events.T)
         j, n_ev = 0, len(ev_cycle)
         for m in range(1, last_cycle + 1):
+            if m % 500 == 0:
+                progress.tick(m, last_cycle)
             tc = t_start + m * period
             while j < n_ev and ev_cycle[j] == m:
                 stamp, k, i = ev_stamp[j], ev_part[j], ev_row[j]

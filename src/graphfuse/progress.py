@@ -2,6 +2,7 @@
 except for a final line)."""
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
 
@@ -33,3 +34,23 @@ class Progress:
         if time.monotonic() - self.t0 > 2.0 or note:
             self.stream.write(f"{self.label}: done in {time.monotonic() - self.t0:.1f}s{' ' + note if note else ''}\n")
         self.stream.flush()
+
+
+# The bar of the command that is running, if any: an estimator's loop calls tick(done, total) now and then and
+# knows nothing of terminals (no bar: a no-op).
+_current: Progress | None = None
+
+
+@contextlib.contextmanager
+def reporting(bar: Progress):
+    global _current
+    previous, _current = _current, bar
+    try:
+        yield bar
+    finally:
+        _current = previous
+
+
+def tick(done: float, total: float) -> None:
+    if _current is not None:
+        _current(done, total)

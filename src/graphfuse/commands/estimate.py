@@ -103,6 +103,7 @@ def run(args) -> int:
     from graphfuse.atomic import atomic_set, guard_outputs
     from graphfuse.io.bag import read_bag
     from graphfuse.io.estimate_bag import write_estimate_bag
+    from graphfuse import progress
     from graphfuse.progress import Progress
 
     out = Path(args.output)
@@ -125,10 +126,10 @@ def run(args) -> int:
         if owners:
             print(f"graphfuse estimate: warning: the input already publishes /tf {', '.join(owners)}; the output's "
                   f"/tf is the estimator's only (a second publisher would be a competing-TF fault)", file=sys.stderr)
-    if sys.stderr.isatty():
-        print(f"running {args.estimator} on {(recording.end_ns - recording.start_ns) * 1e-9:.1f} s of data ...",
-              file=sys.stderr, flush=True)
-    log = registry.run_estimator(args.estimator, recording, config)
+    bar = Progress(f"{args.estimator} on {(recording.end_ns - recording.start_ns) * 1e-9:.1f} s of data", 1)
+    with progress.reporting(bar):
+        log = registry.run_estimator(args.estimator, recording, config)
+    bar.close()
     for note in log.meta.get("notes", []):        # which topics, frames and config were used
         print(f"{args.estimator}: {note}", file=sys.stderr)
     first = next((m for lvl, m in zip(log.diagnostics.level, log.diagnostics.message) if lvl >= 2), "")

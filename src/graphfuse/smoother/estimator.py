@@ -33,6 +33,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
+from graphfuse import progress
 from graphfuse.errors import GraphfuseError
 from graphfuse.estimate_log import (ERROR, OK, WARN, DiagnosticRecorder, EstimateLog, InnovationRecorder,
                                     StateTable)
@@ -300,6 +301,8 @@ class RoverSmoother:
         self.last_cov, self.cov_world, self.cov_v = (None, None), np.full((6, 6), np.nan), np.zeros((3, 3))
         self.first_keyframe()
         for k in range(1, self.n_kf):
+            if k % 50 == 0:
+                progress.tick(k, self.n_kf)
             s = self.step(k)
             self.solve(s)
             self.log_online(k, s.b)
