@@ -286,8 +286,11 @@ class AmclNode:
                 if p.laser_min_range > 0:
                     rmin = max(rmin, p.laser_min_range)
                 nb = int(scans["n_ranges"][i])
-                r, bearing = pf.select_beams(scans["ranges"][i, :nb], float(scans["angle_min"][i]),
-                                             float(scans["angle_increment"][i]), p.max_beams, rmin, rmax)
+                inc = float(scans["angle_increment"][i])
+                if not math.isfinite(inc) or inc == 0.0:      # no bearing for any beam: the scan says nothing
+                    nb = 0
+                r, bearing = pf.select_beams(scans["ranges"][i, :nb], float(scans["angle_min"][i]), inc,
+                                             p.max_beams, rmin, rmax)
                 row["n_beams"] = int(r.size)
                 if r.size == 0:
                     self.diag.add(ts, WARN, scan_name, "scan has no usable beam (all out of range or invalid): "

@@ -39,12 +39,14 @@ from graphfuse.estimate_log import (
 from graphfuse.io.messages import IMU, ODOM, POSE_COV, TWIST_COV
 from graphfuse.limits import PHYSICAL, beyond
 from graphfuse.reasons import (
+    CLOCK_JUMP,
+    NOT_PSD,
     BAD_QUATERNION,
     NEGATIVE_VARIANCE,
     NONFINITE,
     STAMP_BACKWARDS,
 )
-from graphfuse.recording import Recording, Topic
+from graphfuse.recording import Recording, Topic, clock_jumps
 from graphfuse.io.rl_params import KIND_VARIABLES, STATE_NAMES, RlParams, SensorParams
 from graphfuse.topics import ROLES, resolve_topic
 from graphfuse.transforms import TfTree, matrix_to_rpy, quat_to_matrix, rpy_to_matrix
@@ -200,11 +202,13 @@ class RosFilter:
             self.diag.add(int(topic.stamp[idx[3]]), WARN, part, f"{topic.name}: {idx.size - 3} more messages "
                           f"skipped ({idx.size} in all, up to message {idx[-1]}): {reason}")
 
-    def _backwards(self, topic: Topic) -> np.ndarray:
-        """Rows whose stamp is older than a stamp already received on the topic (robot_localization ignores them)."""
+    def _backwards(self, topic: Topic, ignore: np.ndarray) -> np.ndarray:
+        """Rows whose stamp is older than a stamp already received on the topic (robot_localization ignores them);
+        the `ignore` rows (a jumped clock) neither count as backwards nor set the bar for the others."""
         order = np.argsort(topic.recv, kind="stable")
         s = topic.stamp[order]
-        prev_max = np.maximum.accumulate(np.concatenate([[np.iinfo(np.int64).min], s[:-1]]))
+        bar = np.where(ignore[order], np.iinfo(np.int64).min, s)
+        prev_max = np.maximum.accumulate(np.concatenate([[np.iinfo(np.int64).min], bar[:-1]]))
         bad = np.zeros(len(topic), bool)
         bad[order] = s < prev_max
         return bad
@@ -234,6 +238,13 @@ class RosFilter:
         neg = np.any(var < 0, 1)
         self._bad(topic, name, ok & neg, NEGATIVE_VARIANCE)
         ok = ok & ~neg
+        Rc = R[:, cfg_local][:, :, cfg_local]
+        with np.errstate(invalid="ignore"):
+            sym = 0.5 * (Rc + np.swapaxes(Rc, 1, 2))
+            low = np.linalg.eigvalsh(np.where(np.isfinite(sym), sym, 0.0))[:, 0] if len(Rc) else np.zeros(0)
+        not_psd = ok & (low < -1e-9 * np.maximum(np.abs(sym).max(axis=(1, 2)), 1e-300) if len(Rc) else ok)
+        self._bad(topic, name, not_psd, NOT_PSD)
+        ok = ok & ~not_psd
         for lo, hi, limit, what, unit in ((0, 2, self.cfg.max_position, "position", "m"),
                                           (6, 8, self.cfg.max_speed, "velocity", "m/s"),
                                           (9, 11, self.cfg.max_angular_rate, "angular rate", "rad/s"),
@@ -315,8 +326,10 @@ class RosFilter:
                 continue
             if len(topic) == 0:
                 continue
-            ok = ~self._backwards(topic)
-            self._bad(topic, s.name, ~ok, STAMP_BACKWARDS)
+            jumped = clock_jumps(topic)
+            self._bad(topic, s.name, jumped, CLOCK_JUMP)
+            ok = ~self._backwards(topic, jumped) & ~jumped
+            self._bad(topic, s.name, ~ok & ~jumped, STAMP_BACKWARDS)
             d = topic.data
             if s.kind in ("odom", "pose") and any(s.config[0:6]):
                 T, C, pok = self._pose_block(topic, s, tree, d["position"], d["orientation"], d["pose_covariance"], ok)
@@ -533,6 +546,7 @@ class RosFilter:
                     rec_K[k][s] = u.K
                 if not u.accepted:
                     why = ("innovation covariance is singular" if math.isnan(u.nis) else
+                           "innovation covariance is not positive definite" if u.nis < 0 else
                            f"Mahalanobis distance {math.sqrt(u.nis):.2f} >= threshold {thr_[k]:g}")
                     self.diag.add(stamp, WARN, part.name, f"{part.topic}: measurement rejected: {why}")
             if initialized:

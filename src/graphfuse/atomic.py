@@ -95,6 +95,18 @@ def is_rosbag2(path: Path) -> bool:
     return path.is_dir() and (path / "metadata.yaml").is_file()
 
 
+def _is_estimate_log(path: Path) -> bool:
+    """An .npz an earlier graphfuse estimate wrote (an EstimateLog holds a 'header' entry), not a user's file."""
+    if not (path.is_file() and path.suffix == ".npz"):
+        return False
+    import zipfile
+    try:
+        with zipfile.ZipFile(path) as z:
+            return {"header.npy", "states.t.npy"} <= set(z.namelist())
+    except (OSError, zipfile.BadZipFile):
+        return False
+
+
 def guard_outputs(targets, inputs=(), force: bool = False, previous=is_rosbag2) -> None:
     """Outputs never destroy: no target is an input (or inside or around one), none is a symlink, a FIFO or a
     device, and an existing target is replaced only when `previous(target)` says it is an earlier output of the
@@ -110,6 +122,6 @@ def guard_outputs(targets, inputs=(), force: bool = False, previous=is_rosbag2) 
         for src in srcs:
             if r == src or src in r.parents or r in src.parents:
                 raise GraphfuseError(f"{target}: is an input ({src}) or contains it: choose another output")
-        if target.exists() and not force and not previous(target) and not (target.is_file() and target.suffix == ".npz"):
+        if target.exists() and not force and not previous(target) and not _is_estimate_log(target):
             raise GraphfuseError(f"{target}: exists and is not an earlier output of this command; not replaced (use "
                                  f"--force to replace it)")

@@ -7,6 +7,7 @@ NEGATIVE_VARIANCE = "negative variance"
 NOT_PSD = "covariance not positive semi-definite"
 BAD_QUATERNION = "invalid (all-zero or non-finite) orientation quaternion"
 STAMP_BACKWARDS = "header stamp older than an earlier message's (stamps going backwards)"
+CLOCK_JUMP = "header stamp far from the topic's usual stamp-to-receive lag (a jumped clock)"
 
 
 def first(mask) -> str:

@@ -136,3 +136,13 @@ def static_transform_problem(topic: Topic, i: int) -> str:
     if not np.isfinite(q).all() or np.linalg.norm(q) < 1e-6:
         return f"{what}: rotation quaternion {q.tolist()} is not a rotation"
     return ""
+
+
+CLOCK_JUMP_S = 10.0     # s: no driver's latency or clock offset varies this much from message to message
+
+
+def clock_jumps(topic: Topic) -> np.ndarray:
+    """Per message: a header stamp more than CLOCK_JUMP_S from the topic's median stamp-to-receive lag. One stamp
+    from a jumped clock would otherwise stretch a filter's or smoother's time line to it."""
+    lag = (topic.stamp - topic.recv).astype(np.float64) * 1e-9
+    return np.abs(lag - np.median(lag)) > CLOCK_JUMP_S if lag.size else np.zeros(0, bool)

@@ -107,6 +107,9 @@ def run(args) -> int:
     from graphfuse.progress import Progress
 
     out = Path(args.output)
+    if out.suffix == ".npz":
+        raise GraphfuseError(f"-o {out}: names the estimate bag, and its log goes beside it as .npz; give NAME or "
+                             f"NAME.mcap")
     npz = out.with_suffix(".npz") if out.suffix else out.parent / (out.name + ".npz")
     if npz.is_dir() and not args.force:
         raise GraphfuseError(f"{npz}: exists and is a folder; not replaced (use --force)")

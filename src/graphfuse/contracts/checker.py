@@ -36,6 +36,7 @@ RULES: tuple[Rule, ...] = (
     rules_topics.check_frames,
     rules_topics.check_covariances,
     rules_topics.check_quaternions,
+    rules_topics.check_laser_beams,
     rules_odometry.check_wheel_spikes,
     rules_odometry.check_wheel_units,
     rules_odometry.check_twist_vs_pose,

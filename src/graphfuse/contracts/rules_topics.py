@@ -11,8 +11,9 @@ from graphfuse.contracts.rule import rule
 from graphfuse.contracts.signals import covariance_stats, find_gaps, find_spikes, median5, stamp_stats
 from graphfuse.io.messages import IMU, ODOM, POSE_COV, SCAN, TF, TWIST_COV
 from graphfuse.limits import PHYSICAL, beyond
-from graphfuse.reasons import BAD_QUATERNION, NEGATIVE_VARIANCE, NONFINITE, NOT_PSD, STAMP_BACKWARDS, first
-from graphfuse.recording import Topic
+from graphfuse.reasons import (BAD_QUATERNION, CLOCK_JUMP, NEGATIVE_VARIANCE, NONFINITE, NOT_PSD, STAMP_BACKWARDS,
+                               first)
+from graphfuse.recording import CLOCK_JUMP_S, Topic, clock_jumps
 
 if TYPE_CHECKING:
     from graphfuse.contracts.checker import _Context
@@ -57,7 +58,7 @@ def check_stamps(ctx: _Context, topic: Topic) -> None:
                 count=stats["zero_stamps"])
 
 
-@rule("stamp-order", ("non-monotonic", "duplicate-stamps", "stamp-ahead", "stamp-lag", "gap"),
+@rule("stamp-order", ("non-monotonic", "duplicate-stamps", "stamp-ahead", "stamp-lag", "gap", "clock-jump"),
       "header stamps going backwards or repeating, stamps ahead of or far behind receive time, and gaps in "
       "receive time (the bag's start and end count as edges); latched topics are skipped",
       limits=("stamp_ahead_ms", "stamp_lag_ms", "gap_timeout_s"), per_topic=True)
@@ -84,6 +85,10 @@ def check_stamp_order(ctx: _Context, topic: Topic) -> None:
                 f"drops or reorders them", count=nonmono)
     if dup:
         rep.add("warn", name, "duplicate-stamps", f"{dup} messages repeat the previous header stamp", count=dup)
+    jumped = clock_jumps(topic)
+    if jumped.any() and not grouped:
+        rep.add("warn", name, "clock-jump", f"{int(jumped.sum())} messages with a {CLOCK_JUMP} ({first(jumped)}, "
+                f"more than {CLOCK_JUMP_S:g} s): the estimators drop them", count=int(jumped.sum()))
     if stats["lag_ms_min"] is not None and stats["lag_ms_min"] < -lim.stamp_ahead_ms:
         rep.add("warn", name, "stamp-ahead", f"header stamps are up to {-stats['lag_ms_min']:.1f} ms ahead of "
                 f"receive time (median lag {stats['lag_ms_median']:.1f} ms): a clock offset on the publisher?",
@@ -264,11 +269,38 @@ def report_spikes(ctx: _Context, topic: Topic, key: str, floor: float, unit: str
 # (field, PHYSICAL limit, unit) per message type: what every estimator sets aside.
 _PHYSICAL_FIELDS = {IMU: (("angular_velocity", "max_angular_rate", "rad/s"),
                           ("linear_acceleration", "max_acceleration", "m/s^2")),
-                    ODOM: (("linear", "max_speed", "m/s"),)}
+                    ODOM: (("linear", "max_speed", "m/s"), ("position", "max_position", "m"))}
+
+
+@rule("laser-beams", ("scan-no-beams", "scan-geometry"),
+      "laser scans that carry no usable beam (every range non-finite or outside [range_min, range_max]) and "
+      "scans whose angle_increment is zero or not finite (no bearing can be given to a beam)",
+      per_topic=True, types=(SCAN,))
+def check_laser_beams(ctx: _Context, topic: Topic) -> None:
+    d = topic.data
+    inc = np.asarray(d["angle_increment"], float)
+    bad_geometry = ~np.isfinite(inc) | (inc == 0)
+    if bad_geometry.any():
+        ctx.report.add("error", topic.name, "scan-geometry", f"{int(bad_geometry.sum())} scans with angle_increment "
+                       f"zero or not finite ({first(bad_geometry)}): a laser estimator cannot use them",
+                       count=int(bad_geometry.sum()))
+    n = np.asarray(d["n_ranges"], int)
+    ranges = np.asarray(d["ranges"], float)
+    cols = np.arange(ranges.shape[1])[None, :] if ranges.ndim == 2 else np.zeros((1, 0), int)
+    with np.errstate(invalid="ignore"):
+        usable = ((cols < n[:, None]) & np.isfinite(ranges) & (ranges >= np.asarray(d["range_min"])[:, None])
+                  & (ranges <= np.asarray(d["range_max"])[:, None]))
+    empty = ~usable.any(axis=1) if usable.size else np.ones(len(topic), bool)
+    if empty.any():
+        level = "error" if empty.all() else "warn"
+        ctx.report.add(level, topic.name, "scan-no-beams", f"{int(empty.sum())} of {len(topic)} scans have no usable "
+                       f"beam ({first(empty)}): every range is NaN, inf or outside [range_min, range_max]",
+                       count=int(empty.sum()))
 
 
 @rule("physical-limits", ("physical-limits",),
-      "IMU rates and accelerations and wheel speeds beyond the physical limits every estimator sets aside",
+      "IMU rates and accelerations, wheel speeds and odometry positions beyond the physical limits every estimator "
+      "sets aside",
       physical=tuple((limit, unit) for rows in _PHYSICAL_FIELDS.values() for _, limit, unit in rows))
 def check_physical_limits(ctx: _Context) -> None:
     checks = [(t, key, getattr(PHYSICAL, limit), unit) for msgtype, topics in ((IMU, ctx.imus), (ODOM, ctx.odoms))

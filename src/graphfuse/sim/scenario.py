@@ -13,16 +13,20 @@ Optional realism, every part off by default (an old scenario simulates exactly a
 from __future__ import annotations
 
 import copy
+import math
 from pathlib import Path
 
 from graphfuse.config import B, ConfigError, F, I, L, S, V, load_toml, validate
 from graphfuse.sim.kidnap import KIDNAP
 from graphfuse.sim.terrain import MAX_SLOPE
 
+WORLD_M = 1000.0          # m: walls, polygons and landmarks lie within this of the origin (the map is rasterised)
+MAX_ROUTE_S = 7200.0      # s: a route longer than 2 h at the physics rate would not fit in memory
+
 SEGMENT = {
     "kind": S(choices=("hold", "straight", "arc", "turn")),
-    "duration": F(0.0, min=0.0, help="hold: seconds"),
-    "distance": F(0.0, min=0.0, help="straight: metres (forward)"),
+    "duration": F(0.0, min=0.0, max=3600.0, help="hold: seconds"),
+    "distance": F(0.0, min=0.0, max=1e5, help="straight: metres (forward)"),
     "speed": F(0.5, min=0.01, max=5.0, help="straight/arc: cruise speed m/s"),
     "radius": F(1.0, min=0.05, help="arc: radius m"),
     "angle_deg": F(0.0, min=-3600.0, max=3600.0, help="arc/turn: heading change, left positive"),
@@ -71,7 +75,7 @@ SCHEMA = {
         "ground": {"ramp": [RAMP]},
     },
     "route": {
-        "initial_hold": F(0.0, min=0.0, help="seconds stationary before the segments"),
+        "initial_hold": F(0.0, min=0.0, max=3600.0, help="seconds stationary before the segments"),
         "repeat": I(1, min=1, max=1000),
         "max_accel": F(0.5, min=0.01, max=20.0),
         "max_angular_accel": F(1.0, min=0.01, max=50.0),
@@ -164,16 +168,28 @@ def _check_consistency(sc: dict, where: str) -> None:
             raise ConfigError(f"{w}.distance: expected > 0 for a straight, found {seg['distance']}")
         if k in ("arc", "turn") and seg["angle_deg"] == 0:
             raise ConfigError(f"{w}.angle_deg: expected a non-zero heading change for a {k}, found 0")
+    def coordinate(v) -> bool:      # a number inside the world the simulator rasterises
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and abs(v) <= WORLD_M
+    inside = f"finite and within +-{WORLD_M:g} m"
     for i, w in enumerate(sc["world"]["walls"]):
-        if not (isinstance(w, list) and len(w) == 4 and all(isinstance(v, (int, float)) for v in w)):
-            raise ConfigError(f"{where}: world.walls[{i}]: expected [x1, y1, x2, y2], found {w!r}")
+        if not (isinstance(w, list) and len(w) == 4 and all(coordinate(v) for v in w)):
+            raise ConfigError(f"{where}: world.walls[{i}]: expected [x1, y1, x2, y2], {inside}, found {w!r}")
     for i, poly in enumerate(sc["world"]["polygons"]):
         if not (isinstance(poly, list) and len(poly) >= 3 and all(
-                isinstance(p, list) and len(p) == 2 and all(isinstance(v, (int, float)) for v in p) for p in poly)):
-            raise ConfigError(f"{where}: world.polygons[{i}]: expected at least 3 [x, y] points, found {poly!r}")
+                isinstance(p, list) and len(p) == 2 and all(coordinate(v) for v in p) for p in poly)):
+            raise ConfigError(f"{where}: world.polygons[{i}]: expected at least 3 [x, y] points, {inside}, found "
+                              f"{poly!r}")
     for i, p in enumerate(sc["world"]["landmarks"]):
-        if not (isinstance(p, list) and len(p) == 2 and all(isinstance(v, (int, float)) for v in p)):
-            raise ConfigError(f"{where}: world.landmarks[{i}]: expected [x, y], found {p!r}")
+        if not (isinstance(p, list) and len(p) == 2 and all(coordinate(v) for v in p)):
+            raise ConfigError(f"{where}: world.landmarks[{i}]: expected [x, y], {inside}, found {p!r}")
+    r = sc["route"]
+    est = r["initial_hold"] + r["repeat"] * sum(
+        seg["duration"] + seg["distance"] / seg["speed"] + abs(math.radians(seg["angle_deg"])) * (
+            seg["radius"] / seg["speed"] if seg["kind"] == "arc" else 1.0 / seg["angular_speed"])
+        for seg in r["segment"])
+    if est > MAX_ROUTE_S:
+        raise ConfigError(f"{where}: route: about {est:.3g} s of driving, more than {MAX_ROUTE_S:g} s (the simulator "
+                          f"keeps every physics step in memory); shorten the segments or the repeats")
     for i, s in enumerate(sc["slip"]):
         if s["end"] <= s["start"]:
             raise ConfigError(f"{where}: slip[{i}].end: expected > start ({s['start']}), found {s['end']}")

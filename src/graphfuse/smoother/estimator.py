@@ -109,6 +109,9 @@ class RoverSmoother:
             wcfg["timeout"] = icfg["timeout"] = max(self.sel.sensor_timeout, 1e-3)
         cfg = self.cfg = {**cfg, "wheel": wcfg, "imu": icfg}
         self.wheel = wheel_stream(inputs, self.odom_name, wcfg, self.t0, self.dlog) if self.odom_name else None
+        if self.wheel is not None and self.wheel.t.size < 2:
+            self.dlog.add(self.t0, ERROR, self.odom_name, "no usable odometry message: running without the wheels")
+            self.wheel = None
         self.base = self.sel.base_frame or (self.wheel.child if self.wheel else "base_link")
         self.imu = imu_stream(inputs, self.imu_name, icfg, self.base, tf, self.t0, self.dlog) if self.imu_name else None
         for stream, c, what in ((self.wheel, wcfg, "wheel"), (self.imu, icfg, "imu")):

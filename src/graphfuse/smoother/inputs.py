@@ -23,8 +23,8 @@ import numpy as np
 from graphfuse.errors import GraphfuseError
 from graphfuse.estimate_log import ERROR, WARN, DiagnosticRecorder
 from graphfuse.limits import beyond
-from graphfuse.reasons import NONFINITE, STAMP_BACKWARDS, first
-from graphfuse.recording import Recording
+from graphfuse.reasons import CLOCK_JUMP, NONFINITE, STAMP_BACKWARDS, first
+from graphfuse.recording import Recording, clock_jumps
 from graphfuse.topics import ROLES, resolve_topic
 from graphfuse.transforms import TfTree, quat_to_rpy
 
@@ -51,6 +51,14 @@ def detect_topics(rec: Recording, odom: str, imu: str, use_odom: bool = True,
     if o is None and i is None:
         raise GraphfuseError("the bag has neither a nav_msgs/Odometry nor a sensor_msgs/Imu topic to fuse")
     return o, i, notes
+
+
+def _clock_plausible(topic, name: str, diag: DiagnosticRecorder) -> np.ndarray:
+    jumped = clock_jumps(topic)
+    if jumped.any():
+        diag.add(int(topic.recv[np.argmax(jumped)]), WARN, name, f"{int(jumped.sum())} messages dropped: "
+                                                                  f"{CLOCK_JUMP} ({first(jumped)})")
+    return ~jumped
 
 
 def _finite_rows(*arrays) -> np.ndarray:
@@ -131,12 +139,19 @@ def wheel_stream(rec: Recording, name: str, cfg: dict, t0: int, diag: Diagnostic
     if np.any(floor > 0):       # a driver that claims too little noise on some axis (skid steer: yaw rate)
         d = np.einsum("nii->ni", cov)
         d[...] = np.where(np.isfinite(d) & (d > 0) & (d != -1), np.maximum(d, floor), d)
-    ok = _finite_rows(twist, cov)
+    ok = _finite_rows(twist)
     if not ok.all():
         diag.add(int(topic.stamp[0]), WARN, name, f"{int((~ok).sum())} messages dropped: {NONFINITE} "
                                                        f"({first(~ok)})")
+    ok &= _clock_plausible(topic, name, diag)
     ok &= _within_limits(topic, name, diag, (("linear", twist[:, :2], cfg["max_speed"], "m/s"),
                                              ("angular.z", twist[:, 2:], cfg["max_yaw_rate"], "rad/s")))
+    cov_finite = _finite_rows(cov)
+    if (ok & ~cov_finite).any():     # a covariance with NaN/inf: set it aside, fuse the twist (as the peer does)
+        diag.add(int(topic.stamp[0]), WARN, name, f"{int((ok & ~cov_finite).sum())} messages with a {NONFINITE} in "
+                                                       f"the twist covariance ({first(ok & ~cov_finite)}): their "
+                                                       f"twist is fused with sigmas {cfg['default_sigmas']} (vx vy wz)")
+    cov[~cov_finite] = np.diag(np.square(cfg["default_sigmas"]))
     diag_cov = np.diagonal(cov, axis1=1, axis2=2)
     bad_cov = ok & (np.any(diag_cov <= 0, axis=1) | (cov[:, 0, 0] == -1))
     not_psd = ok & ~bad_cov & _not_psd(cov)
@@ -176,6 +191,7 @@ def imu_stream(rec: Recording, name: str, cfg: dict, base_frame: str, tf: TfTree
     if not ok.all():
         diag.add(int(topic.stamp[0]), WARN, name, f"{int((~ok).sum())} messages dropped: {NONFINITE} "
                                                        f"({first(~ok)})")
+    ok &= _clock_plausible(topic, name, diag)
     ok &= _within_limits(topic, name, diag, (("angular_velocity", gyro, cfg["max_angular_rate"], "rad/s"),
                                              ("linear_acceleration", acc, cfg["max_acceleration"], "m/s^2")))
     if not ok.any():
