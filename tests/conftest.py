@@ -40,3 +40,15 @@ def test2_bag(shared_data) -> Path:
     if not p.exists():
         pytest.skip(f"{p} is absent")
     return p
+
+
+@pytest.fixture(scope="module")
+def short():
+    """The first 20 s of straight_turn_straight (latched topics whole): small inputs for many bad-input runs."""
+    from graphfuse.sim import load_scenario, simulate
+    rec = simulate(load_scenario(scenario_path("straight_turn_straight")))
+    end = rec.start_ns + 20 * 10**9
+    for name, t in list(rec.topics.items()):
+        if len(t) > 1 and name not in ("/tf_static", "/map"):
+            rec.topics[name] = t.select(t.stamp <= end)
+    return rec

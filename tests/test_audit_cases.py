@@ -10,17 +10,7 @@ from graphfuse import reasons, registry
 from graphfuse.cli import main
 from graphfuse.config import ConfigError
 from graphfuse.io.bag import write_bag
-from graphfuse.sim import load_scenario, simulate
-
-
-@pytest.fixture(scope="module")
-def short():
-    rec = simulate(load_scenario(scenario_path("straight_turn_straight")))
-    end = rec.start_ns + 20 * 10**9
-    for name, t in list(rec.topics.items()):
-        if len(t) > 1 and name not in ("/tf_static", "/map"):
-            rec.topics[name] = t.select(t.stamp <= end)
-    return rec
+from graphfuse.sim import load_scenario
 
 
 def _text(log):

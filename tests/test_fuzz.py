@@ -25,16 +25,6 @@ CONFIG_DIR = Path(__file__).resolve().parents[1] / "baselines"
 VALUES = [np.nan, np.inf, -np.inf, 1e30, -1e30, 0.0, -1.0, 1e6]
 
 
-@pytest.fixture(scope="module")
-def short():
-    rec = simulate(load_scenario(scenario_path("straight_turn_straight")))
-    end = rec.start_ns + 20 * 10**9
-    for name, t in list(rec.topics.items()):
-        if len(t) > 1 and name not in ("/tf_static", "/map"):
-            rec.topics[name] = t.select(t.stamp <= end)
-    return rec
-
-
 corruption = st.tuples(st.sampled_from(sorted(FIELDS)), st.integers(0, 10**6), st.integers(0, 10**6),
                        st.sampled_from(VALUES), st.booleans())
 
