@@ -185,3 +185,17 @@ def test_check_and_the_estimators_name_a_set_aside_message_in_the_same_words(sts
         cfg = registry.get(name).load_config(ekf_cfg if name == "ekf" else None)
         text = _text(registry.run_estimator(name, bad, cfg))
         assert phrase in text and f"message {i}" in text, f"{name}: {text[:2000]}"
+
+
+def test_ekf_bias_says_when_its_gyro_bias_estimate_passes_any_real_gyros(shared_data):
+    """On the Jackal's test2.bag with the default sensor set, the wheels' yaw rate disagrees with the gyro and the
+    bias state absorbs it (before: -0.5 rad/s and 85 m, with 0 errors). Now an ERROR names the bias; with the
+    limit raised (an option) the same run says nothing, so the message comes from the limit."""
+    from graphfuse.io.bag import read_bag
+    rec = read_bag(shared_data / "robot_localization" / "test2.bag")
+    est = registry.get("ekf+bias")
+    log = registry.run_estimator("ekf+bias", rec, est.load_config(None))
+    errors = [m for lvl, m in zip(log.diagnostics.level, log.diagnostics.message) if lvl == 2]
+    assert any("gyro bias estimate" in m and "beyond the physical limit 0.1 rad/s" in m for m in errors), errors
+    quiet = registry.run_estimator("ekf+bias", rec, est.load_config(None, max_gyro_bias=10.0))
+    assert not any("gyro bias estimate" in m for m in quiet.diagnostics.message)
