@@ -1,15 +1,11 @@
-"""The study report: results/<study>/report.html, static and self-contained (PNG images embedded as base64).
+"""The report's figures, each a function of one case's saved job results (JobData) returning a base64 PNG.
 
 Plots only what the study saved: each job's log.npz (EstimateLog.load), series.npz (the evaluation's time series
-and the truth at the same stamps) and metrics.json, plus summary.json. Per scenario and fault case:
-trajectories against truth; error against time with a +-3 sigma envelope per estimator; NEES and NIS against time
-with their 95 % chi-square bands; innovations per sensor with +-2 sqrt(S); the gyro-z bias estimate against truth
-with +-2 sigma; dropout windows shaded on every time axis.
+and the truth at the same stamps) and metrics.json.
 """
 from __future__ import annotations
 
 import base64
-import html
 import io
 import json
 import math
@@ -17,10 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from graphfuse.atomic import atomic_write_text
 from graphfuse.estimate_log import EstimateLog
 from graphfuse.metrics import chi2_band
-from graphfuse.summary import build_summary, table_rows
 
 NS = 1_000_000_000
 MAX_POINTS = 1500          # per plotted line: enough for the eye, keeps the page small
@@ -90,7 +84,6 @@ def _shade(ax, windows) -> None:
             ax.axvline(a, color="0.4", lw=1.2, ls="--")
 
 
-# --------------------------------------------------------------------------------------------- figures
 def fig_trajectory(jobs: list[JobData]) -> str:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.5, 5.0))
@@ -248,13 +241,6 @@ def fig_bias(jobs: list[JobData]) -> str | None:
     return _png(fig)
 
 
-# --------------------------------------------------------------------------------------------- page
-CSS = """body{font-family:sans-serif;margin:1.5em;max-width:1400px}table{border-collapse:collapse;font-size:12px}
-td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}td:nth-child(-n+3),th{text-align:left}
-th{background:#eee}img{max-width:100%;display:block;margin:0.5em 0}h3{margin-top:1.5em}.note{color:#555}
-.na{color:#999}"""
-
-
 def fig_particle_cloud(jobs: list[JobData]) -> str | None:
     """Particle-cloud snapshots of a particle filter (log.meta["particle_cloud"]) over the true path: before,
     at and after each event window, and the last one, so re-localisation (or its absence) is visible."""
@@ -285,118 +271,6 @@ def fig_particle_cloud(jobs: list[JobData]) -> str | None:
     ax.legend(fontsize=7, markerscale=3)
     ax.set_title(f"{j.row['estimator']}: particle cloud snapshots")
     return _png(fig)
-
-
-def _table_html(summary: dict) -> str:
-    head, body = table_rows(summary)
-    out = ["<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head) + "</tr>"]
-    for cells in body:
-        out.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>")
-    return "\n".join(out) + "</table>"
-
-
-def _img(b64: str, alt: str) -> str:
-    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{b64}">'
-
-
-def _section(results_dir: str, scen: str, fault: str, seed, rows: list[dict], case: dict, na: list, multi: bool) -> str:
-    """The HTML of one (scenario, fault[, seed]) section with its figures (pure: runs in a worker process)."""
-    results_dir = Path(results_dir)
-    jobs = []
-    for r in rows:
-        folder = results_dir / r["dir"]
-        if (folder / "metrics.json").is_file():
-            j = JobData(folder, r)
-            if j.ok:
-                jobs.append(j)
-    title = f"{scen} / {fault}" + (f" / seed {seed}" if multi else "")
-    parts = [f"<h2 id='{html.escape(scen)}-{html.escape(fault)}'>{html.escape(title)}</h2>"]
-    inject = "; ".join(" ".join(f"{k}={v}" for k, v in f.items()) for f in case.get("inject", []))
-    parts.append(f"<p>{html.escape(case.get('description', ''))}"
-                 + (f" <code>{html.escape(inject)}</code>" if inject else "") + "</p>")
-    if jobs and jobs[0].windows:
-        parts.append("<p class='note'>dropout windows / kidnaps (s from bag start): " + ", ".join(
-            f"{a:.1f}–{b:.1f}" if b > a else f"{a:.1f}" for a, b in jobs[0].windows) + "</p>")
-    for r in rows:
-        if r.get("status") != "ok":
-            parts.append(f"<p class='na'>{html.escape(r['estimator'])}: {html.escape(str(r.get('status')))} "
-                         f"{html.escape(r.get('error', ''))}</p>")
-    for f, e in na:
-        if f == fault:
-            parts.append(f"<p class='na'>{html.escape(e)}: n/a (this case has no config variant for it)</p>")
-    if not jobs:
-        return "\n".join(parts)
-    parts.append("<h3>Trajectories</h3>" + _img(fig_trajectory(jobs), f"{title} trajectories"))
-    parts.append("<h3>Error against time, ±3σ</h3>" + _img(fig_errors(jobs), f"{title} errors"))
-    parts.append("<h3>NEES and NIS against time</h3>" + _img(fig_consistency(jobs), f"{title} NEES and NIS"))
-    inn = fig_innovations(jobs)
-    if inn:
-        parts.append("<h3>Innovations per sensor</h3>" + _img(inn, f"{title} innovations"))
-    bias = fig_bias(jobs)
-    if bias:
-        parts.append("<h3>Gyro bias</h3>" + _img(bias, f"{title} gyro bias"))
-    cloud = fig_particle_cloud(jobs)
-    if cloud:
-        parts.append("<h3>Particle cloud</h3>" + _img(cloud, f"{title} particle cloud"))
-    return "\n".join(parts)
-
-
-def _section_star(args) -> tuple[int, str]:
-    i, task = args
-    return i, _section(*task)
-
-
-def build_report(results_dir: str | Path, progress=None, workers: int = 1) -> str:
-    """The report page; `workers` > 1 draws the sections in that many processes."""
-    results_dir = Path(results_dir)
-    summary = build_summary(results_dir)
-    st = json.loads((results_dir / "study.json").read_text())
-    desc = {f["name"]: f for f in st["faults"]}
-    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>graphfuse study {html.escape(summary['study'])}"
-             f"</title><style>{CSS}</style></head><body>",
-             f"<h1>graphfuse study <code>{html.escape(summary['study'])}</code></h1>",
-             f"<p>{html.escape(summary.get('description', ''))}</p>"]
-    for n in summary.get("notes") or []:
-        parts.append(f"<p class='note'>note: {html.escape(n)}</p>")
-    parts += ["<h2>Summary</h2>", "<p class='note'>Online estimates. NEES on (x, y, yaw), honest ≈ 3; "
-              "bands are per-sample two-sided 95 % chi-square bands. Grey spans on time plots: dropout windows; grey lines: kidnaps.</p>",
-              _table_html(summary)]
-    groups: dict[tuple, list[dict]] = {}
-    for r in summary["rows"]:
-        groups.setdefault((r["scenario"], r["fault"], r.get("seed")), []).append(r)
-    tasks = [(str(results_dir), scen, fault, seed, rows, desc.get(fault, {}), summary.get("not_applicable", []),
-              len({r.get("seed") for r in summary["rows"] if r["scenario"] == scen}) > 1)
-             for (scen, fault, seed), rows in groups.items()]
-    sections = []
-    if workers > 1 and len(tasks) > 1:
-        from graphfuse.study import LocalExecutor      # the study's workers: quiet on Ctrl-C, stopped on a signal
-        executor = LocalExecutor(workers)
-        done: dict[int, str] = {}
-        try:
-            for i, sec in executor.map_unordered(_section_star, list(enumerate(tasks))):
-                done[i] = sec
-                if progress:
-                    progress(len(done), len(tasks))
-        except BaseException:
-            executor.stop()
-            raise
-        executor.close()
-        sections = [done[i] for i in range(len(tasks))]
-    else:
-        for i, t in enumerate(tasks):
-            sections.append(_section(*t))
-            if progress:
-                progress(i + 1, len(tasks))
-    parts += sections
-    parts.append("</body></html>")
-    return "\n".join(parts)
-
-
-def write_report(results_dir: str | Path, output: str | Path | None = None, progress=None, workers: int = 1) -> Path:
-    results_dir = Path(results_dir)
-    out = Path(output) if output else results_dir / "report.html"
-    atomic_write_text(out, build_report(results_dir, progress, workers))
-    return out
 
 
 def fig_end_points(logs: dict[str, EstimateLog], title: str = "") -> bytes:
