@@ -192,16 +192,45 @@ class EstimateLog:
     smoothed: StateTable | None = None   # final smoothed estimate, smoothers only
     meta: dict = field(default_factory=dict)
 
+    def thinned(self, max_states: int, max_innovations: int) -> "EstimateLog":
+        """The same log with at most `max_states` states (online and smoothed) and, per sensor, `max_innovations`
+        innovation rows picked evenly in index (first and last kept) plus up to as many rejected ones, without the
+        Kalman gains: what a plot needs, at a fraction of the size. meta["thinned"] records what was kept of what."""
+        def pick(n: int, m: int) -> np.ndarray:
+            return np.arange(n) if n <= m else np.unique(np.linspace(0, n - 1, m).round().astype(np.int64))
+
+        def states(st: StateTable | None) -> StateTable | None:
+            if st is None:
+                return None
+            k = pick(len(st), max_states)
+            return StateTable(*(getattr(st, f)[k] for f in st.__dataclass_fields__))
+
+        inn = self.innovations
+        rows = []
+        for sensor in np.unique(inn.sensor):
+            mine = np.flatnonzero(inn.sensor == sensor)
+            rejected = mine[~inn.accepted[mine]]     # the rows a reader looks for: every rejection, up to the cap
+            rows += [mine[pick(len(mine), max_innovations)], rejected[pick(len(rejected), max_innovations)]]
+        rows = np.unique(np.concatenate(rows)) if rows else np.zeros(0, np.int64)
+        kept = InnovationTable(*(getattr(inn, f)[rows] for f in inn.__dataclass_fields__ if f != "K"))
+        thin = {"states": [len(self.states), int(len(pick(len(self.states), max_states)))],
+                "innovations": [len(inn), int(len(rows))]}
+        return EstimateLog(self.estimator, self.frame, self.base_frame, states(self.states), kept, self.diagnostics,
+                           states(self.smoothed), {**self.meta, "thinned": thin})
+
     # ---- persistence: one .npz, written to a temporary file and renamed into place ----
-    def save(self, path: str | os.PathLike) -> None:
+    def save(self, path: str | os.PathLike, single: bool = False) -> None:
+        """`single` stores the float columns as float32 (7 significant digits: 1e-5 m at 100 m), for logs kept
+        for plotting; stamps stay int64 ns."""
         arrays: dict[str, np.ndarray] = {}
         for prefix, table in (("states", self.states), ("smoothed", self.smoothed),
                               ("innovations", self.innovations), ("diagnostics", self.diagnostics)):
             if table is None:
                 continue
             for name in table.__dataclass_fields__:
-                if getattr(table, name) is not None:     # optional columns (InnovationTable.K) may be absent
-                    arrays[f"{prefix}.{name}"] = getattr(table, name)
+                a = getattr(table, name)
+                if a is not None:     # optional columns (InnovationTable.K) may be absent
+                    arrays[f"{prefix}.{name}"] = a.astype(np.float32) if single and a.dtype == np.float64 else a
         # meta["timing"] (wall-clock figures) is not part of the estimate: the same input saves the same bytes
         header = {"estimator": self.estimator, "frame": self.frame, "base_frame": self.base_frame,
                   "meta": {k: v for k, v in self.meta.items() if k != "timing"}}

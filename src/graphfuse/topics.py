@@ -14,7 +14,7 @@ from graphfuse.recording import TRUTH_PREFIX, Recording
 
 ROLES = {"odom": ODOM, "wheel": ODOM, "imu": IMU, "scan": SCAN, "map": GRID, "tf": TF}
 # What estimators publish: a bag that is an earlier estimate carries them, and they are no one's input.
-OUTPUT_TOPICS = ("/odometry/filtered", "/amcl_pose")
+OUTPUT_TOPICS = ("/odometry/filtered", "/odometry/smoothed", "/amcl_pose")
 STATIC_TF = "/tf_static"          # latched: the robot's geometry, not the 'tf' role (the dynamic tree)
 
 

@@ -124,24 +124,26 @@ class _closing:
         self.reader.close()
 
 
-def write_bag(recording: Recording, path: str | Path, progress=None, single_file: bool = False) -> Path:
+def write_bag(recording: Recording, path: str | Path, progress=None, single_file: bool = False,
+              compress: bool = False) -> Path:
     """Write every topic of `recording` as ROS 2 does, replaced atomically: a rosbag2 folder `path` holding
     `<name>_0.mcap` and metadata.yaml (`ros2 bag record -o x` writes x/x_0.mcap; a trailing .mcap is not repeated
     inside), or with `single_file` the one MCAP file `path` (Foxglove opens it directly; graphfuse's own
-    metadata, kept in metadata.yaml, is not in it)."""
+    metadata, kept in metadata.yaml, is not in it). `compress` writes zstd-compressed MCAP chunks
+    (`ros2 bag record --storage-preset-profile zstd_fast` does the same; every MCAP reader decodes them)."""
     target = Path(path)
     if single_file:
         with atomic_path(target) as staged:
-            folder = _write_bag_folder(recording, staged.with_name(staged.name + ".bag"), progress)
+            folder = _write_bag_folder(recording, staged.with_name(staged.name + ".bag"), progress, compress)
             os.replace(next(folder.glob("*.mcap")), staged)
         return target
     with atomic_path(target) as staged:
-        _write_bag_folder(recording, staged, progress)
+        _write_bag_folder(recording, staged, progress, compress)
     return target
 
 
-def _write_bag_folder(recording: Recording, staged: Path, progress=None) -> Path:
-    from rosbags.rosbag2 import StoragePlugin, Writer
+def _write_bag_folder(recording: Recording, staged: Path, progress=None, compress: bool = False) -> Path:
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
     ts = _typestore()
     builder = MessageBuilder(ts)
@@ -150,6 +152,8 @@ def _write_bag_folder(recording: Recording, staged: Path, progress=None) -> Path
         if recording.topics[n].msgtype not in ROWS:
             raise GraphfuseError(f"cannot write topic {n}: unsupported type {recording.topics[n].msgtype}")
     writer = Writer(staged, version=9, storage_plugin=StoragePlugin.MCAP)
+    if compress:
+        writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
     if recording.metadata:
         writer.set_custom_data(METADATA_KEY, json.dumps(recording.metadata, sort_keys=True, default=str))
     writer.open()

@@ -54,7 +54,14 @@ def _parse_stamp(text: str) -> int:
     return -ns if neg else ns
 
 
-def tum_text(t_ns, position, orientation) -> str:
+def _fixed(v: float, decimals: int) -> str:
+    text = f"{v:.{decimals}f}".rstrip("0").rstrip(".")
+    return "0" if text in ("", "-0") else text
+
+
+def tum_text(t_ns, position, orientation, decimals: tuple[int, int] | None = None) -> str:
+    """The TUM text; `decimals` = (position, quaternion) rounds to that many decimals (trailing zeros dropped)
+    for files kept in bulk, e.g. (6, 9): 1 um and 1e-9; without it, floats round-trip exactly."""
     t_ns = np.asarray(t_ns, np.int64)
     position = np.asarray(position, float).reshape(-1, 3)
     orientation = np.asarray(orientation, float).reshape(-1, 4)
@@ -65,27 +72,32 @@ def tum_text(t_ns, position, orientation) -> str:
     out.write(HEADER + "\n")
     for t, p, q in zip(t_ns, position, orientation):
         # repr-precision floats: a reader gets back the same doubles.
-        out.write(" ".join([_stamp_text(t), *(repr(float(v)) for v in p), *(repr(float(v)) for v in q)]) + "\n")
+        if decimals is None:
+            out.write(" ".join([_stamp_text(t), *(repr(float(v)) for v in p), *(repr(float(v)) for v in q)]) + "\n")
+        else:
+            stamp = _stamp_text(t).rstrip("0").rstrip(".")      # still exact: the dropped digits are zeros
+            out.write(" ".join([stamp, *(_fixed(float(v), decimals[0]) for v in p),
+                                *(_fixed(float(v), decimals[1]) for v in q)]) + "\n")
     return out.getvalue()
 
 
-def write_tum(path: str | os.PathLike, t_ns, position, orientation) -> None:
-    atomic_write_text(Path(path), tum_text(t_ns, position, orientation))
+def write_tum(path: str | os.PathLike, t_ns, position, orientation, decimals: tuple[int, int] | None = None) -> None:
+    atomic_write_text(Path(path), tum_text(t_ns, position, orientation, decimals))
 
 
-def write_states_tum(path: str | os.PathLike, states: StateTable) -> None:
+def write_states_tum(path: str | os.PathLike, states: StateTable, decimals: tuple[int, int] | None = None) -> None:
     """Export an EstimateLog state table (x y z roll pitch yaw) as a TUM trajectory. A non-finite pose is never
     written (the estimator's diagnostics say why it has one)."""
     pose = np.asarray(states.pose, float).reshape(-1, 6)
     ok = np.isfinite(pose).all(axis=1)
     pose = pose[ok]
     q = quat_from_rpy(pose[:, 3], pose[:, 4], pose[:, 5]).reshape(-1, 4)
-    write_tum(path, np.asarray(states.t)[ok], pose[:, :3], q)
+    write_tum(path, np.asarray(states.t)[ok], pose[:, :3], q, decimals)
 
 
-def write_odometry_tum(path: str | os.PathLike, topic: Topic) -> None:
+def write_odometry_tum(path: str | os.PathLike, topic: Topic, decimals: tuple[int, int] | None = None) -> None:
     """Export a nav_msgs/Odometry topic (e.g. /ground_truth/odom) as a TUM trajectory (header stamps)."""
-    write_tum(path, topic.stamp, topic["position"], topic["orientation"])
+    write_tum(path, topic.stamp, topic["position"], topic["orientation"], decimals)
 
 
 def read_tum(path: str | os.PathLike) -> TumTrajectory:

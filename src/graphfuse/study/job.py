@@ -25,17 +25,31 @@ from graphfuse.io.results import (
 )
 from graphfuse.study.plan import BagJob, Job, code_version, load_estimator
 
-JOB_FILES = ("metrics.json", "trajectory.tum", "log.npz", "series.npz")
+JOB_FILES = ("metrics.json", "trajectory.tum", "log.npz", "series.npz")   # + trajectory_smoothed.tum (smoothers)
 NS = 1_000_000_000
+# What a study keeps of a job, beside metrics.json (every number, from the full-rate estimate): the full-rate
+# trajectories as TUM (evo's input), and for the report's plots a log and series thinned to PLOT_ROWS rows
+# (a panel is a few hundred pixels wide) in float32.
+PLOT_ROWS = 600
+TUM_DECIMALS = (6, 9)         # 1 um, quaternion 1e-9: far below any estimator's error, a third of repr's size
+
+
+def truth_tum_path(bag_path: str | Path) -> Path:
+    """The ground truth of a study's cached bag as TUM, beside it: the reference for `evo_ape` on a job's TUM."""
+    return Path(str(bag_path) + ".truth.tum")
 
 
 def make_bag(bag: BagJob) -> str:
-    """Simulate a scenario and write its bag (atomically; nothing if it is already there)."""
+    """Simulate a scenario and write its bag (zstd chunks) and its truth TUM (atomically; nothing if there)."""
     from graphfuse.io.bag import write_bag
+    from graphfuse.io.tum import write_odometry_tum
     from graphfuse.sim import load_scenario, simulate
 
-    if not Path(bag.bag_path).exists():
-        write_bag(simulate(load_scenario(bag.scenario_path), seed=bag.seed), bag.bag_path)
+    truth = truth_tum_path(bag.bag_path)
+    if not Path(bag.bag_path).exists() or not truth.exists():
+        rec = simulate(load_scenario(bag.scenario_path), seed=bag.seed)
+        write_odometry_tum(truth, rec["/ground_truth/odom"], TUM_DECIMALS)
+        write_bag(rec, bag.bag_path, compress=True)
     return bag.bag_path
 
 
@@ -103,9 +117,11 @@ def run_job(job: Job) -> dict:
     with atomic_path(Path(job.out_dir)) as d:
         d.mkdir()
         if log is not None and series is not None:
-            log.save(d / "log.npz")
-            write_states_tum(d / "trajectory.tum", log.states)
-            np.savez_compressed(d / "series.npz", **series)
+            write_states_tum(d / "trajectory.tum", log.states, TUM_DECIMALS)
+            if log.smoothed is not None and len(log.smoothed):
+                write_states_tum(d / "trajectory_smoothed.tum", log.smoothed, TUM_DECIMALS)
+            log.thinned(PLOT_ROWS, PLOT_ROWS).save(d / "log.npz", single=True)
+            np.savez_compressed(d / "series.npz", **_thinned_series(series, PLOT_ROWS))
         (d / "metrics.json").write_text(json.dumps(record.to_dict(), indent=1, sort_keys=True, allow_nan=False))
     return {"label": job.label, "status": record.status, "error": record.error}
 
@@ -118,6 +134,16 @@ def _diagnostic_counts(log) -> dict:
     for lvl, src in zip(d.level.tolist(), d.source.tolist()):
         k = f"{Level(min(max(int(lvl), 0), 2)).name} {src}"
         out[k] = out.get(k, 0) + 1
+    return out
+
+
+def _thinned_series(series: dict, rows: int) -> dict:
+    """Each series at most `rows` rows, picked evenly in index (arrays of one length share the picks), float32."""
+    out = {}
+    for k, v in series.items():
+        if v.ndim and len(v) > rows:
+            v = v[np.unique(np.linspace(0, len(v) - 1, rows).round().astype(np.int64))]
+        out[k] = v.astype(np.float32) if v.dtype == np.float64 else v
     return out
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from graphfuse.errors import GraphfuseError
 from graphfuse.study.executors import DaskExecutor, LocalExecutor
-from graphfuse.study.job import make_bag, run_job
+from graphfuse.study.job import make_bag, run_job, truth_tum_path
 from graphfuse.study.plan import Plan, is_done
 
 
@@ -67,7 +67,8 @@ def run_plan(plan: Plan, workers: int | None = None, scheduler: str | None = Non
     todo = [j for j in plan.jobs if force or not is_done(j)]
     res.skipped = len(plan.jobs) - len(todo)
     needed = {j.bag_path for j in todo}
-    bags = [b for b in plan.bags if b.bag_path in needed and not Path(b.bag_path).exists()]
+    bags = [b for b in plan.bags if b.bag_path in needed
+            and not (Path(b.bag_path).exists() and truth_tum_path(b.bag_path).exists())]
     _prune_bags(plan)
     if not todo:
         res.wall_s = time.perf_counter() - t0
@@ -101,7 +102,7 @@ def _prune_bags(plan: Plan) -> None:
     d = plan.results_dir / "bags"
     if not d.is_dir():
         return
-    keep = {Path(b.bag_path).name for b in plan.bags}
+    keep = {Path(p).name for b in plan.bags for p in (b.bag_path, truth_tum_path(b.bag_path))}
     for p in d.iterdir():
         if p.name not in keep and not p.name.startswith("."):
             shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
