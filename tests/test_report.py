@@ -81,8 +81,26 @@ def test_report_is_self_contained_with_every_plot(report):
     assert len(srcs) == 10
     for title in ("trajectories", "errors", "NEES and NIS", "innovations", "gyro bias"):
         assert text.count(f'{title}"') == 2, title
-    assert "<table>" in text and text.count("<tr>") == 3      # header + 2 rows
+    full = text[text.index("id='all-numbers'"):]
+    assert "<table>" in full and full.count("<tr>") == 3      # header + 2 rows
     assert "dropout windows / kidnaps (s from bag start): 12.0–22.0" in text
+
+
+def test_report_leads_with_findings_whose_numbers_are_the_summary_rows(report):
+    text = report.read_text()
+    order = [text.index(mark) for mark in ("id='findings'", "class='matrix'", "id='contents'",
+                                           "id='straight_turn_straight-nominal'", "id='all-numbers'")]
+    assert order == sorted(order), order
+    rows = {(r["fault"], r["estimator"]): r for r in json.loads((report.parent / "summary.json").read_text())["rows"]}
+    cells = re.findall(r"data-ate='([^']*)' data-ratio='([^']*)' data-case='([^']*)' data-estimator='([^']*)'", text)
+    assert len(cells) == len(rows) == 2
+    for ate, ratio, case, est in cells:
+        assert float(ate) == pytest.approx(rows[(case, est)]["ate_m"], rel=1e-12)
+        assert float(ratio) == pytest.approx(rows[(case, est)]["ate_m"] / rows[("nominal", est)]["ate_m"], rel=1e-12)
+    for case in ("nominal", "imu_dropout_10s"):         # the table of contents links every case
+        assert f"<a href='#straight_turn_straight-{case}'>" in text[order[2]:order[3]]
+    md = (report.parent / "summary.md").read_text()
+    assert md.index("## Findings") < md.index("## All numbers")
 
 
 def test_every_image_renders_in_chromium(report, chromium, tmp_path):

@@ -13,6 +13,8 @@ Columns (online estimate):
   nis_mean_per_dof_max: the largest mean NIS / dof of any sensor (honest ~1)
 - coverage_2sigma: share of samples inside the 2-sigma (x, y, yaw) ellipsoid (0.954 when honest)
 - lag_s: turn lag of the estimated yaw rate behind the true one
+- step_rms_m, step_rms_yaw_rad: smoothness, the RMS change of the position / yaw error from one online state to
+  the next (jitter and correction jumps; drift hardly counts); per state, so compare one estimator across cases
 - innovation_rho1: largest |lag-1 autocorrelation| of any normalised innovation component (white: ~0);
   innovation_rho1_yaw: per sensor, the lag-1 autocorrelation of its yaw / yaw-rate innovation (a time offset
   between the IMU and the wheels shows up here)
@@ -33,6 +35,7 @@ from pathlib import Path
 
 from graphfuse.atomic import atomic_write_text
 from graphfuse.errors import GraphfuseError
+from graphfuse.findings import build_findings, findings_markdown
 from graphfuse.io.results import JobRecord, at, typed_path
 
 NONDETERMINISTIC = ("runtime_s",)
@@ -46,6 +49,8 @@ NUMBER_COLUMNS = {
     "heading_final_rad": "metrics.online.heading.final",
     "heading_final_sigma_rad": "metrics.online.heading.final_sigma",
     "heading_rmse_rad": "metrics.online.heading.rmse",
+    "step_rms_m": "metrics.online.smoothness.step_rms_m",
+    "step_rms_yaw_rad": "metrics.online.smoothness.step_rms_yaw_rad",
     "nees_mean": "metrics.online.nees.mean",
     "nees_in_band": "metrics.online.nees.fraction_in_band",
     "coverage_2sigma": "metrics.online.coverage.mahalanobis.2",
@@ -159,9 +164,11 @@ def build_summary(results_dir: str | Path) -> dict:
             row = {k: j[k] for k in ("scenario", "fault", "estimator", "seed")} | {"status": "missing"}
         row["dir"] = j["dir"]
         rows.append(row)
-    return {"study": st["name"], "description": st.get("description", ""), "scenarios": st["scenarios"],
-            "faults": [f["name"] for f in st["faults"]], "estimators": st["estimators"], "notes": st["notes"],
-            "not_applicable": st.get("not_applicable", []), "rows": rows}
+    out = {"study": st["name"], "description": st.get("description", ""), "scenarios": st["scenarios"],
+           "faults": [f["name"] for f in st["faults"]], "estimators": st["estimators"], "notes": st["notes"],
+           "not_applicable": st.get("not_applicable", []), "rows": rows}
+    out["findings"] = build_findings(out)
+    return out
 
 
 # --------------------------------------------------------------------------------------------- markdown
@@ -190,6 +197,8 @@ MD_COLUMNS = [
     ("NIS in band", lambda r: _pct(r.get("nis_in_band"))),
     ("2σ coverage", lambda r: _pct(r.get("coverage_2sigma"))),
     ("lag ms", lambda r: _f(r.get("lag_s"), "{:.0f}", 1000.0)),
+    ("step RMS mm / mdeg", lambda r: "–" if r.get("step_rms_m") is None else
+     f"{1000 * r['step_rms_m']:.2f} / {1000 * math.degrees(r['step_rms_yaw_rad']):.1f}"),
     ("yaw innovation ρ1 per sensor", lambda r: ", ".join(
         f"{_short(k)} {v:+.2f}" for k, v in sorted((r.get("innovation_rho1_yaw") or {}).items())) or "–"),
     ("NIS mean/dof (worst sensor)", lambda r: _f(r.get("nis_mean_per_dof_max"), "{:.2f}")),
@@ -226,11 +235,14 @@ def table_rows(summary: dict) -> tuple[list[str], list[list[str]]]:
 
 
 def to_markdown(summary: dict) -> str:
+    """Findings first (graphfuse.findings), then every row, then the notes."""
     head, body = table_rows(summary)
     lines = [f"# Study `{summary['study']}`", ""]
     if summary.get("description"):
         lines += [summary["description"], ""]
-    lines += ["Online estimates against ground truth. NEES on (x, y, yaw), 3 dof: honest ≈ 3; bands are the "
+    if summary.get("findings"):
+        lines += findings_markdown(summary["findings"], summary["faults"])
+    lines += ["## All numbers", "", "Online estimates against ground truth. NEES on (x, y, yaw), 3 dof: honest ≈ 3; bands are the "
               "per-sample two-sided 95 % chi-square bands (honest ≈ 95 % in band). Columns are explained in "
               "`graphfuse.summary`; every number is in summary.json.", ""]
     lines.append("| " + " | ".join(head) + " |")

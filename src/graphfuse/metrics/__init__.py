@@ -15,7 +15,7 @@ Conventions
 Modules, by role (everything is re-exported here: `from graphfuse.metrics import evaluate` etc.)
 - records: the _Record base (to_dict), to_json, NS       - options: EvaluationOptions
 - truth: Truth, truth_from_recording                      - association: associate (time association), pose_error
-- trajectory: SE(2) alignment, ATE, RPE, heading error   - consistency: chi-square bands, NEES, coverage
+- trajectory: SE(2) alignment, ATE, RPE, heading, smoothness  - consistency: chi-square bands, NEES, coverage
 - innovations: NIS, innovation bias and whiteness        - dynamics: turn lag, dropout recovery, bias error, age
 - evaluation: TrajectoryMetrics / evaluate_states, Metrics / evaluate (the records' annotations resolve there)
 """
@@ -27,7 +27,7 @@ from graphfuse.metrics.truth import Truth, truth_from_recording, _sorted_unique 
 from graphfuse.metrics.association import (associate, Association, pose_error, _bracket as _bracket, _lerp as _lerp,
                                            _lerp_pose as _lerp_pose)
 from graphfuse.metrics.trajectory import (align_se2, Ate, ate, distance_pairs, Heading, heading, Rpe, rpe,
-                                          SE2Alignment, _se3 as _se3)
+                                          SE2Alignment, Smoothness, smoothness, _se3 as _se3)
 from graphfuse.metrics.consistency import (chi2_band, Consistency, consistency, Coverage, coverage, nees_over_runs,
                                            nees_values, RunsConsistency, SIGMA_MASS)
 from graphfuse.metrics.innovations import (autocorrelation, innovation_components, innovation_stats, InnovationStats,
@@ -40,7 +40,8 @@ from graphfuse.metrics.evaluation import evaluate, evaluate_states, Metrics, Tra
 
 __all__ = [
     "NS", "to_json", "EvaluationOptions", "Truth", "truth_from_recording", "associate", "Association", "pose_error",
-    "align_se2", "Ate", "ate", "distance_pairs", "Heading", "heading", "Rpe", "rpe", "SE2Alignment", "chi2_band",
+    "align_se2", "Ate", "ate", "distance_pairs", "Heading", "heading", "Rpe", "rpe", "SE2Alignment", "Smoothness",
+    "smoothness", "chi2_band",
     "Consistency", "consistency", "Coverage", "coverage", "nees_over_runs", "nees_values", "RunsConsistency",
     "SIGMA_MASS", "autocorrelation", "innovation_components", "innovation_stats", "InnovationStats", "nis_stats",
     "NisStats", "bias_error", "BiasError", "dropout_recovery", "DropoutRecovery", "Recovery", "recovery_time",

@@ -17,8 +17,9 @@ from graphfuse.metrics.dynamics import (BiasError, DropoutRecovery, TransformAge
 from graphfuse.metrics.innovations import InnovationStats, NisStats, innovation_components, nis_stats
 from graphfuse.metrics.options import EvaluationOptions
 from graphfuse.metrics.records import _Record, _series, to_json
-from graphfuse.metrics.trajectory import Ate, Heading, Rpe, align_se2, ate, heading, rpe
-from graphfuse.metrics.truth import Truth, truth_from_recording
+from graphfuse.metrics.trajectory import (Ate, Heading, Rpe, Smoothness, align_se2, ate, heading, rpe,
+                                          smoothness)
+from graphfuse.metrics.truth import Truth, _sorted_unique, truth_from_recording
 from graphfuse.recording import Recording
 
 XY_YAW = (0, 1, 5)                 # indices of x, y, yaw in the 6-vector pose
@@ -32,6 +33,7 @@ class TrajectoryMetrics(_Record):
     ate_se2: Ate | None = None
     rpe: Rpe | None = None
     heading: Heading | None = None
+    smoothness: Smoothness | None = None
     nees: Consistency | None = None          # (x, y, yaw), 3 dof
     coverage: Coverage | None = None
     turn_lag: TurnLag | None = None
@@ -65,6 +67,8 @@ def evaluate_states(states: StateTable, truth: Truth, options: EvaluationOptions
     if out.rpe.n_pairs == 0:
         out.skipped["rpe"] = f"truth travels less than rpe_delta_m = {o.rpe_delta_m} m"
     out.heading = heading(err[:, 5], sig[:, 5], a.t)
+    own, _ = _sorted_unique(np.asarray(states.t, np.int64))      # at the estimate's own stamps, not the truth's
+    out.smoothness = smoothness(states.t[own], states.pose[own], truth.t, truth.pose)
     if np.isfinite(nees3).any():
         out.nees = consistency(nees3, 3, o.confidence)
         out.coverage = coverage(err3, cov3, nees3)

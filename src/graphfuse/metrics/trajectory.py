@@ -1,4 +1,4 @@
-"""Trajectory error: SE(2) alignment, absolute trajectory error, relative pose error, heading error."""
+"""Trajectory error: SE(2) alignment, absolute trajectory error, relative pose error, heading error, smoothness."""
 from __future__ import annotations
 
 import math
@@ -174,3 +174,36 @@ def heading(err_yaw: np.ndarray, sigma_yaw: np.ndarray, t_ns: np.ndarray) -> Hea
         return Heading()
     return Heading(len(e), float(np.sqrt(np.mean(e ** 2))), float(e.mean()), float(np.abs(e).mean()),
                    float(np.abs(e).max()), float(e[-1]), float(sigma_yaw[-1]), float(t_ns[-1]) / NS)
+
+
+@dataclass
+class Smoothness(_Record):
+    """How much the estimate's error changes from one state to the next: e_k = x_hat_k - x(t_k) at the estimate's
+    own stamps (truth interpolated there), d_k = e_k - e_{k-1}. An estimate that follows the true motion smoothly
+    has small d even while it drifts; jitter and correction jumps show in d. Per state, so compare one estimator
+    across cases (estimators publish at different rates; rate_hz says which)."""
+    n_steps: int = 0
+    rate_hz: float = math.nan
+    step_rms_m: float = math.nan        # sqrt(mean |d_xy|^2)
+    step_max_m: float = math.nan
+    step_rms_yaw_rad: float = math.nan  # sqrt(mean d_yaw^2)
+    step_max_yaw_rad: float = math.nan
+
+
+def smoothness(t_ns: np.ndarray, est_pose: np.ndarray, truth_t_ns: np.ndarray, true_pose: np.ndarray) -> Smoothness:
+    """Smoothness of an estimate at its own stamps inside the truth's time span (see Smoothness)."""
+    t = np.asarray(t_ns, np.int64)
+    inside = (t >= truth_t_ns[0]) & (t <= truth_t_ns[-1]) & np.isfinite(est_pose).all(axis=1)
+    t, p = t[inside], np.asarray(est_pose, float)[inside]
+    if len(t) < 3:
+        return Smoothness()
+    tq, tt = t.astype(float), np.asarray(truth_t_ns).astype(float)
+    true_yaw = np.unwrap(true_pose[:, 5])
+    e_xy = p[:, :2] - np.column_stack([np.interp(tq, tt, true_pose[:, i]) for i in (0, 1)])
+    e_yaw = wrap_angle(p[:, 5] - np.interp(tq, tt, true_yaw))
+    d_xy = np.linalg.norm(np.diff(e_xy, axis=0), axis=1)
+    d_yaw = wrap_angle(np.diff(e_yaw))
+    span = (t[-1] - t[0]) / NS
+    return Smoothness(len(d_xy), (len(t) - 1) / span if span > 0 else math.nan,
+                      float(np.sqrt(np.mean(d_xy ** 2))), float(d_xy.max()),
+                      float(np.sqrt(np.mean(d_yaw ** 2))), float(np.abs(d_yaw).max()))

@@ -13,6 +13,8 @@ import json
 from pathlib import Path
 
 from graphfuse.atomic import atomic_write_text
+from graphfuse.findings import anchor
+from graphfuse.report.findings import findings_html
 from graphfuse.report.figures import (
     JobData,
     fig_bias,
@@ -28,7 +30,9 @@ from graphfuse.summary import build_summary, table_rows
 CSS = """body{font-family:sans-serif;margin:1.5em;max-width:1400px}table{border-collapse:collapse;font-size:12px}
 td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}td:nth-child(-n+3),th{text-align:left}
 th{background:#eee}img{max-width:100%;display:block;margin:0.5em 0}h3{margin-top:1.5em}.note{color:#555}
-.na{color:#999}"""
+.na{color:#999}table.matrix td{text-align:center}table.matrix td:first-child{text-align:left}
+td.over{color:#a00;font-weight:bold}td.cautious{color:#05a;font-weight:bold}ul.findings li{margin:0.3em 0}
+.ev{font-size:11px;color:#555}details{margin:1em 0}"""
 
 
 def _table_html(summary: dict) -> str:
@@ -37,6 +41,21 @@ def _table_html(summary: dict) -> str:
     for cells in body:
         out.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>")
     return "\n".join(out) + "</table>"
+
+
+def _contents_html(tasks: list) -> str:
+    """Links to every case section, one line per scenario, and to the full table."""
+    by_scen: dict[str, list] = {}
+    for _, scen, fault, seed, *_ in tasks:
+        by_scen.setdefault(scen, []).append((fault, seed))
+    lines = []
+    for scen, cases in by_scen.items():
+        multi = len({seed for _, seed in cases}) > 1
+        links = ", ".join(f"<a href='#{html.escape(anchor(scen, f))}'>{html.escape(f)}"
+                          f"{f' (seed {seed})' if multi else ''}</a>" for f, seed in cases)
+        lines.append(f"<li>{html.escape(scen)}: {links}</li>")
+    return ("<h2 id='contents'>Cases</h2><ul class='contents'>" + "".join(lines)
+            + "<li><a href='#all-numbers'>all numbers (the full table)</a></li></ul>")
 
 
 def _img(b64: str, alt: str) -> str:
@@ -54,7 +73,7 @@ def _section(results_dir: str, scen: str, fault: str, seed, rows: list[dict], ca
             if j.ok:
                 jobs.append(j)
     title = f"{scen} / {fault}" + (f" / seed {seed}" if multi else "")
-    parts = [f"<h2 id='{html.escape(scen)}-{html.escape(fault)}'>{html.escape(title)}</h2>"]
+    parts = [f"<h2 id='{html.escape(anchor(scen, fault))}'>{html.escape(title)}</h2>"]
     inject = "; ".join(" ".join(f"{k}={v}" for k, v in f.items()) for f in case.get("inject", []))
     parts.append(f"<p>{html.escape(case.get('description', ''))}"
                  + (f" <code>{html.escape(inject)}</code>" if inject else "") + "</p>")
@@ -100,11 +119,8 @@ def build_report(results_dir: str | Path, progress=None, workers: int = 1) -> st
              f"</title><style>{CSS}</style></head><body>",
              f"<h1>graphfuse study <code>{html.escape(summary['study'])}</code></h1>",
              f"<p>{html.escape(summary.get('description', ''))}</p>"]
-    for n in summary.get("notes") or []:
-        parts.append(f"<p class='note'>note: {html.escape(n)}</p>")
-    parts += ["<h2>Summary</h2>", "<p class='note'>Online estimates. NEES on (x, y, yaw), honest ≈ 3; "
-              "bands are per-sample two-sided 95 % chi-square bands. Grey spans on time plots: dropout windows; grey lines: kidnaps.</p>",
-              _table_html(summary)]
+    if summary.get("findings"):
+        parts.append(findings_html(summary["findings"], summary["faults"]))
     groups: dict[tuple, list[dict]] = {}
     for r in summary["rows"]:
         groups.setdefault((r["scenario"], r["fault"], r.get("seed")), []).append(r)
@@ -131,7 +147,15 @@ def build_report(results_dir: str | Path, progress=None, workers: int = 1) -> st
             sections.append(_section(*t))
             if progress:
                 progress(i + 1, len(tasks))
+    parts.append(_contents_html(tasks))
     parts += sections
+    parts += ["<h2 id='all-numbers'>All numbers</h2>", "<p class='note'>Online estimates. NEES on (x, y, yaw), "
+              "honest ≈ 3; bands are per-sample two-sided 95 % chi-square bands. Grey spans on time plots: dropout "
+              "windows; grey lines: kidnaps.</p>", _table_html(summary)]
+    notes = summary.get("notes") or []
+    if notes:
+        parts.append(f"<details><summary>{len(notes)} notes on the plan</summary><ul>"
+                     + "".join(f"<li class='note'>{html.escape(n)}</li>" for n in notes) + "</ul></details>")
     parts.append("</body></html>")
     return "\n".join(parts)
 

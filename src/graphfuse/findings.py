@@ -1,0 +1,277 @@
+"""The study's answers, computed from the summary rows: what each estimator got right, where its uncertainty was
+dishonest, which faults broke it and whether its innovations showed it.
+
+Pure: `build_findings(summary)` takes the summary (graphfuse.summary.build_summary) and returns plain data, kept
+in summary.json under "findings" and rendered first in summary.md and the report. Every number in a finding is
+a summary column of a named row, or a ratio of two; each statement names its rows (scenario, case, estimator) so
+a reader can follow it to the evidence.
+
+Verdicts (thresholds in THRESHOLDS):
+- ATE ratio: a case's ATE over the same estimator's nominal ATE on the same scenario. A fault *hurt* an estimator
+  when the ratio is at least `hurt_ratio` and the ATE grew by at least `hurt_min_m` (a 2x of 1 cm is no harm).
+- Consistency: the mean (x, y, yaw) NEES against the per-sample two-sided 95 % chi-square(3) band [0.22, 9.35]:
+  above it "overconfident" (the covariance claims more than the error allows), below it "too cautious" (the
+  covariance is far wider than the error), inside it "consistent" (honest = 3).
+- Exposed: a fault's innovations showed it when the worst sensor's mean NIS per dof is at least `nis_ratio` times
+  nominal's and above `nis_per_dof_min`, or the share of innovations in their band fell by `nis_band_drop`.
+  A fault that hurt an estimator whose NIS did not show it is the dangerous kind: smooth, confident and wrong.
+- Bias recovered: the final gyro-z bias error within `bias_sigmas` of its own sigma.
+"""
+from __future__ import annotations
+
+import math
+
+from graphfuse.metrics import chi2_band
+
+NOMINAL = "nominal"
+THRESHOLDS = {"hurt_ratio": 1.5, "hurt_min_m": 0.02, "nis_ratio": 2.0, "nis_per_dof_min": 2.0, "nis_band_drop": 0.10,
+              "bias_sigmas": 2.0, "heading_drift_deg": 5.0, "confidence": 0.95}
+SMOOTHNESS_CASE = "imu_r_x10"        # the R-scaling comparison: a weaker IMU, judged against nominal
+DROPOUT_CASE = "imu_dropout_10s"
+
+
+def _num(v) -> float | None:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
+
+
+def consistency_verdict(nees_mean) -> str | None:
+    """'overconfident' / 'too cautious' / 'consistent' from the mean (x, y, yaw) NEES; None without one."""
+    v = _num(nees_mean)
+    if v is None:
+        return None
+    lo, hi = chi2_band(3, 1, THRESHOLDS["confidence"])
+    return "overconfident" if v > hi else "too cautious" if v < lo else "consistent"
+
+
+def exposed(row: dict, nominal: dict) -> bool | None:
+    """Did the case's innovations show the fault (see the module docstring)? None without innovations."""
+    t = THRESHOLDS
+    nis, nis0 = _num(row.get("nis_mean_per_dof_max")), _num(nominal.get("nis_mean_per_dof_max"))
+    band, band0 = _num(row.get("nis_in_band")), _num(nominal.get("nis_in_band"))
+    if nis is None and band is None:
+        return None
+    by_nis = nis is not None and nis0 is not None and nis > t["nis_per_dof_min"] and nis >= t["nis_ratio"] * nis0
+    by_band = band is not None and band0 is not None and band0 - band >= t["nis_band_drop"]
+    return bool(by_nis or by_band)
+
+
+def anchor(scenario: str, fault: str) -> str:
+    """The report's id of a case section (page.py uses the same)."""
+    return f"{scenario}-{fault}"
+
+
+def _cell(row: dict, nominal: dict | None) -> dict:
+    ate, ate0 = _num(row.get("ate_m")), _num((nominal or {}).get("ate_m"))
+    ratio = ate / ate0 if ate is not None and ate0 else None
+    cell = {"ate_m": ate, "ratio": ratio, "nees_mean": _num(row.get("nees_mean")),
+            "verdict": consistency_verdict(row.get("nees_mean")), "nis_in_band": _num(row.get("nis_in_band")),
+            "nis_mean_per_dof_max": _num(row.get("nis_mean_per_dof_max"))}
+    if nominal is not None and row.get("fault") != NOMINAL:
+        cell["hurt"] = bool(ratio is not None and ratio >= THRESHOLDS["hurt_ratio"]
+                            and ate - ate0 >= THRESHOLDS["hurt_min_m"])
+        cell["exposed"] = exposed(row, nominal)
+    return cell
+
+
+def _ev(scenario: str, fault: str, estimator: str) -> dict:
+    return {"scenario": scenario, "fault": fault, "estimator": estimator, "anchor": anchor(scenario, fault)}
+
+
+def build_findings(summary: dict) -> dict:
+    ok = [r for r in summary["rows"] if r.get("status") == "ok"]
+    first_seed = {}                   # a study over several seeds: the findings read each scenario's first seed
+    for r in ok:
+        first_seed[r["scenario"]] = min(first_seed.get(r["scenario"], r.get("seed") or 0), r.get("seed") or 0)
+    by = {(r["scenario"], r["fault"], r["estimator"]): r for r in ok
+          if (r.get("seed") or 0) == first_seed[r["scenario"]]}
+    scenarios = [s for s in summary["scenarios"] if any(k[0] == s for k in by)]
+    faults, estimators = summary["faults"], summary["estimators"]
+    matrices = {}
+    for s in scenarios:
+        m = {}
+        for e in estimators:
+            nominal = by.get((s, NOMINAL, e))
+            cells = {f: _cell(by[(s, f, e)], nominal) for f in faults if (s, f, e) in by}
+            if cells:
+                m[e] = cells
+        matrices[s] = m
+    statements = (_fault_statements(matrices, faults) + _consistency_statements(matrices)
+                  + _bias_statements(by, scenarios, estimators) + _heading_statements(by, scenarios, estimators)
+                  + _dropout_statements(by, scenarios, estimators) + _smoothness_statements(by, scenarios, estimators))
+    return {"thresholds": dict(THRESHOLDS), "nees_band": list(chi2_band(3, 1, THRESHOLDS["confidence"])),
+            "matrices": matrices, "statements": statements}
+
+
+def _fault_statements(matrices: dict, faults: list) -> list[dict]:
+    out = []
+    for f in faults:
+        if f == NOMINAL:
+            continue
+        hurt, silent, shown, absorbed = [], [], [], []
+        for s, m in matrices.items():
+            for e, cells in m.items():
+                c = cells.get(f)
+                if c is None or "hurt" not in c:
+                    continue
+                if c["hurt"]:
+                    hurt.append((s, e, c))
+                    (shown if c["exposed"] else silent if c["exposed"] is False else []).append((s, e, c))
+                else:
+                    absorbed.append((s, e, c))
+        if not hurt and not absorbed:
+            continue
+        n = len(hurt) + len(absorbed)
+        text = f"{f}: hurt {len(hurt)} of {n} estimator runs (ATE at least x{THRESHOLDS['hurt_ratio']:g} nominal)"
+        if hurt:
+            worst = max(hurt, key=lambda h: h[2]["ratio"])
+            text += f", worst {worst[1]} on {worst[0]} (x{worst[2]['ratio']:.1f}, {worst[2]['ate_m']:.2f} m)"
+            text += f"; innovations showed it in {len(shown)}, stayed silent in {len(silent)}"
+            if silent:
+                text += " (" + ", ".join(f"{e} on {s}" for s, e, _ in silent) + ": smooth and wrong)"
+        if absorbed:
+            text += f"; absorbed by {len(absorbed)}"
+        out.append({"kind": "fault", "fault": f, "text": text,
+                    "numbers": {"hurt": len(hurt), "exposed": len(shown), "silent": len(silent),
+                                "absorbed": len(absorbed)},
+                    "evidence": [_ev(s, f, e) for s, e, _ in hurt + absorbed]})
+    return out
+
+
+def _consistency_statements(matrices: dict) -> list[dict]:
+    out = []
+    per_est: dict[str, list] = {}
+    for s, m in matrices.items():
+        for e, cells in m.items():
+            c = cells.get(NOMINAL)
+            if c and c["verdict"]:
+                per_est.setdefault(e, []).append((s, c))
+    for e, items in per_est.items():
+        verdicts = {c["verdict"] for _, c in items}
+        detail = ", ".join(f"{s} {c['nees_mean']:.2g}" for s, c in items)
+        if verdicts == {"consistent"}:
+            text = f"{e} is consistent on nominal data (mean NEES {detail}; honest 3)"
+        else:
+            bad = [(s, c) for s, c in items if c["verdict"] != "consistent"]
+            text = (f"{e} is " + " / ".join(sorted({c['verdict'] for _, c in bad})) + " on nominal data in "
+                    f"{len(bad)} of {len(items)} scenarios (mean NEES {detail}; 95 % band "
+                    f"{chi2_band(3, 1, THRESHOLDS['confidence'])[0]:.2f}-{chi2_band(3, 1, THRESHOLDS['confidence'])[1]:.2f})")
+        out.append({"kind": "consistency", "estimator": e, "text": text,
+                    "numbers": {s: c["nees_mean"] for s, c in items},
+                    "verdicts": {s: c["verdict"] for s, c in items},
+                    "evidence": [_ev(s, NOMINAL, e) for s, _ in items]})
+    return out
+
+
+def _bias_statements(by: dict, scenarios: list, estimators: list) -> list[dict]:
+    out = []
+    for e in estimators:
+        items = []
+        for s in scenarios:
+            r = by.get((s, NOMINAL, e))
+            err, sig = _num((r or {}).get("gyro_bias_error_z")), _num((r or {}).get("gyro_bias_sigma_z"))
+            if err is not None and sig:
+                items.append((s, err, sig))
+        if not items:
+            continue
+        within = [i for i in items if abs(i[1]) <= THRESHOLDS["bias_sigmas"] * i[2]]
+        detail = ", ".join(f"{s} {1000 * err:+.2f} mrad/s = {abs(err) / sig:.1f} sigma" for s, err, sig in items)
+        out.append({"kind": "bias", "estimator": e,
+                    "text": f"{e} recovers the gyro-z bias within {THRESHOLDS['bias_sigmas']:g} sigma in "
+                            f"{len(within)} of {len(items)} scenarios (final error {detail})",
+                    "numbers": {s: {"error": err, "sigma": sig, "sigmas": abs(err) / sig} for s, err, sig in items},
+                    "evidence": [_ev(s, NOMINAL, e) for s, _, _ in items]})
+    return out
+
+
+def _heading_statements(by: dict, scenarios: list, estimators: list) -> list[dict]:
+    out = []
+    for e in estimators:
+        items = [(s, _num(by[(s, NOMINAL, e)].get("heading_final_rad")), _num(by[(s, NOMINAL, e)].get(
+            "heading_final_sigma_rad"))) for s in scenarios if (s, NOMINAL, e) in by]
+        drift = [(s, h, sg) for s, h, sg in items if h is not None and abs(math.degrees(h)) >= THRESHOLDS[
+            "heading_drift_deg"]]
+        if drift:
+            detail = ", ".join(f"{s} {math.degrees(h):+.1f} deg" + (f" (claims ±{math.degrees(sg):.1f})" if sg else "")
+                               for s, h, sg in drift)
+            out.append({"kind": "heading", "estimator": e,
+                        "text": f"{e} drifts in heading on nominal data: final error {detail}",
+                        "numbers": {s: h for s, h, _ in drift}, "evidence": [_ev(s, NOMINAL, e) for s, _, _ in drift]})
+    return out
+
+
+def _dropout_statements(by: dict, scenarios: list, estimators: list) -> list[dict]:
+    out = []
+    for s in scenarios:
+        items = []
+        for e in estimators:
+            r = by.get((s, DROPOUT_CASE, e))
+            if r is None or r.get("sigma_yaw_t0_rad") is None:
+                continue
+            items.append((e, _num(r.get("recovery_nees_s")), _num(r.get("recovery_heading_s")),
+                          _num(r.get("recovery_position_s"))))
+        if not items:
+            continue
+        fmt = lambda v: "never" if v is None else f"{v:.1f} s"       # noqa: E731
+        detail = "; ".join(f"{e} {fmt(n)} / {fmt(h)} / {fmt(p)}" for e, n, h, p in items)
+        out.append({"kind": "dropout", "scenario": s,
+                    "text": f"{s}, {DROPOUT_CASE}: recovery after the dropout (NEES / heading / position): {detail}",
+                    "numbers": {e: {"nees": n, "heading": h, "position": p} for e, n, h, p in items},
+                    "evidence": [_ev(s, DROPOUT_CASE, e) for e, *_ in items]})
+    return out
+
+
+def _smoothness_statements(by: dict, scenarios: list, estimators: list) -> list[dict]:
+    out = []
+    for s in scenarios:
+        items = []
+        for e in estimators:
+            r, r0 = by.get((s, SMOOTHNESS_CASE, e)), by.get((s, NOMINAL, e))
+            if r is None or r0 is None:
+                continue
+            step, step0 = _num(r.get("step_rms_m")), _num(r0.get("step_rms_m"))
+            yaw, yaw0 = _num(r.get("step_rms_yaw_rad")), _num(r0.get("step_rms_yaw_rad"))
+            ate, ate0 = _num(r.get("ate_m")), _num(r0.get("ate_m"))
+            if None in (step, step0, yaw, yaw0, ate, ate0) or not (step0 and yaw0 and ate0):
+                continue
+            items.append((e, step / step0, yaw / yaw0, ate / ate0, _num(r.get("nis_mean_per_dof_max"))))
+        if not items:
+            continue
+        detail = "; ".join(f"{e} x{p:.2f} / x{y:.2f} (ATE x{a:.2f})" for e, p, y, a, _ in items)
+        out.append({"kind": "smoothness", "scenario": s,
+                    "text": f"{s}, {SMOOTHNESS_CASE} against nominal: step-to-step error change of position / yaw "
+                            f"{detail} (below 1: smoother)",
+                    "numbers": {e: {"step_ratio": p, "yaw_step_ratio": y, "ate_ratio": a} for e, p, y, a, _ in items},
+                    "evidence": [_ev(s, SMOOTHNESS_CASE, e) for e, *_ in items]})
+    return out
+
+
+# --------------------------------------------------------------------------------------------- text
+VERDICT_MARK = {"consistent": "✓", "overconfident": "▲ over", "too cautious": "▽ cautious", None: ""}
+LEGEND = ("cells: ATE on nominal, else ATE ratio to the same estimator's nominal (colour: ≤1.2 green, ≤2 yellow, "
+          "≤5 orange, beyond red); ✓ mean NEES inside the 95 % χ²(3) band, ▲ over = overconfident (above it), "
+          "▽ cautious = too cautious (below it); NIS! = the fault hurt and the innovations showed it, "
+          "silent! = it hurt and they did not")
+
+
+def cell_text(fault: str, c: dict) -> str:
+    """One matrix cell as text (the same in HTML and Markdown)."""
+    if c["ate_m"] is None:
+        return "–"
+    head = f"{c['ate_m']:.3f} m" if fault == NOMINAL or c["ratio"] is None else f"×{c['ratio']:.2f}"
+    tail = [VERDICT_MARK[c["verdict"]]] if c["verdict"] else []
+    if c.get("hurt"):
+        tail.append("NIS!" if c.get("exposed") else "silent!" if c.get("exposed") is False else "")
+    return " ".join([head] + [t for t in tail if t])
+
+
+def findings_markdown(findings: dict, faults: list[str]) -> list[str]:
+    lines = ["## Findings", ""] + [f"- {st['text']}" for st in findings["statements"]] + [""]
+    for scen, m in findings["matrices"].items():
+        cases = [f for f in faults if any(f in cells for cells in m.values())]
+        lines += [f"### {scen}: estimator × case", "", "| estimator | " + " | ".join(cases) + " |",
+                  "|" + "|".join("---" for _ in range(len(cases) + 1)) + "|"]
+        for est, cells in m.items():
+            lines.append(f"| {est} | " + " | ".join(cell_text(f, cells[f]) if f in cells else "n/a"
+                                                    for f in cases) + " |")
+        lines.append("")
+    return lines + [LEGEND, ""]
