@@ -6,6 +6,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -274,6 +275,9 @@ def test_kill_9_leaves_no_worker_running_and_the_next_run_finishes_the_study(tmp
     assert again.returncode == 0, again.stderr
     assert not list(out.rglob(".*.tmp")), "a temporary folder was left"
     assert len(list(out.rglob("metrics.json"))) == 4 and len(finished) >= 1
+    on_disk = sum(f.stat().st_size for f in out.rglob("*") if f.is_file()) / 1e6
+    said = re.search(r": ([0-9.]+) MB in all: bags ([0-9.]+) MB", again.stderr)     # the run says its size
+    assert said and float(said.group(1)) == pytest.approx(on_disk, abs=0.051), again.stderr
 
 
 # --------------------------------------------------------------------------------------------- the baseline

@@ -57,5 +57,19 @@ def _run_locked(args, st, plan) -> int:
         rbar = Progress(f"report {st.name}", 1)
         out = report.write_report(plan.results_dir, progress=rbar, workers=args.workers or st.workers)
         rbar.close()
-        print(f"wrote {out}", file=sys.stderr)
+        print(f"wrote {out} ({_mb(out.stat().st_size)})", file=sys.stderr)
+    print(f"{plan.results_dir}: {_sizes(plan.results_dir)}", file=sys.stderr)
     return 1 if res.failed else 0
+
+
+def _mb(n: int) -> str:
+    return f"{n / 1e6:.1f} MB"
+
+
+def _sizes(folder: Path) -> str:
+    """What the study folder holds on disk: in all, the cached bags, the job folders, the report."""
+    files = [f for f in folder.rglob("*") if f.is_file()]
+    total = sum(f.stat().st_size for f in files)
+    bags = sum(f.stat().st_size for f in files if f.relative_to(folder).parts[0] == "bags")
+    report = sum(f.stat().st_size for f in files if f.name == "report.html" and f.parent == folder)
+    return (f"{_mb(total)} in all: bags {_mb(bags)}, jobs {_mb(total - bags - report)}, report {_mb(report)}")
