@@ -418,3 +418,24 @@ def test_ate_and_rpe_equal_evo(tmp_path, all_pairs):
     assert m.rpe.n_pairs == len(rpe_t.error)
     assert m.rpe.trans_rmse == pytest.approx(rpe_t.get_statistic(evo_metrics.StatisticsType.rmse), rel=1e-9)
     assert m.rpe.rot_rmse == pytest.approx(rpe_r.get_statistic(evo_metrics.StatisticsType.rmse), rel=1e-6)
+
+
+def test_smoothness_is_the_step_to_step_change_of_the_error():
+    """Known by construction: a constant offset is perfectly smooth; white jitter of sigma per axis gives an RMS
+    step of 2 sigma in the plane (each axis' step has variance 2 sigma^2) and sqrt(2) sigma in yaw; a steady drift
+    of v m/s gives v * dt per state."""
+    rng = np.random.default_rng(21)
+    t, pose, _ = drive(60.0, dt=0.02)
+    offset = pose.copy()
+    offset[:, 0] += 0.3
+    assert M.smoothness(t, offset, t, pose).step_rms_m == pytest.approx(0.0, abs=1e-12)
+    jitter = pose.copy()
+    jitter[:, :2] += rng.normal(0, 0.01, (len(t), 2))
+    jitter[:, 5] = wrap_angle(jitter[:, 5] + rng.normal(0, 0.002, len(t)))
+    s = M.smoothness(t, jitter, t, pose)
+    assert s.step_rms_m == pytest.approx(2 * 0.01, rel=0.03)
+    assert s.step_rms_yaw_rad == pytest.approx(math.sqrt(2) * 0.002, rel=0.03)
+    assert s.rate_hz == pytest.approx(50.0) and s.n_steps == len(t) - 1
+    drift = pose.copy()
+    drift[:, 1] += 0.05 * (t - t[0]) / NS
+    assert M.smoothness(t[::5], drift[::5], t, pose).step_rms_m == pytest.approx(0.05 * 0.1, rel=1e-6)
