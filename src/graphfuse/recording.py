@@ -34,6 +34,7 @@ TRUTH_PREFIX = "/ground_truth/"
 # Metadata keys an estimator may see; everything else (the scenario text with its true biases, the faults
 # that were injected, the seed) is truth: a real robot's estimator is not told either.
 INPUT_METADATA_KEYS = ("scenario_name", "source")
+TRUTH_TOPICS = "truth_topics"      # metadata key: further topic names that are evaluation-only
 
 
 @dataclass
@@ -115,13 +116,25 @@ class Recording:
         return tree
 
     def split_truth(self) -> tuple["Recording", "Recording"]:
-        """(inputs, truth): ground-truth topics and truth-bearing metadata go to `truth` only."""
-        inputs = Recording({k: v for k, v in self.topics.items() if not k.startswith(TRUTH_PREFIX)},
+        """(inputs, truth): ground-truth topics (under /ground_truth/, and those named in metadata[TRUTH_TOPICS],
+        e.g. a recorded bag's motion-capture topic a study uses as its reference) and truth-bearing metadata go to
+        `truth` only."""
+        named = set(self.metadata.get(TRUTH_TOPICS) or ())
+
+        def is_truth(name: str) -> bool:
+            return name.startswith(TRUTH_PREFIX) or name in named
+
+        inputs = Recording({k: v for k, v in self.topics.items() if not is_truth(k)},
                            {k: copy.deepcopy(v) for k, v in self.metadata.items() if k in INPUT_METADATA_KEYS},
                            list(self.unused))
-        truth = Recording({k: v for k, v in self.topics.items() if k.startswith(TRUTH_PREFIX)},
+        truth = Recording({k: v for k, v in self.topics.items() if is_truth(k)},
                           copy.deepcopy(self.metadata), [])
         return inputs, truth
+
+    def mark_truth(self, *names: str) -> None:
+        """Make topics of this recording evaluation-only: split_truth (and so registry.run_estimator) sends them
+        to the truth side, as it does /ground_truth/*."""
+        self.metadata[TRUTH_TOPICS] = sorted(set(self.metadata.get(TRUTH_TOPICS) or ()) | set(names))
 
 
 def static_transform_problem(topic: Topic, i: int) -> str:

@@ -104,6 +104,10 @@ def read_tum(path: str | os.PathLike) -> TumTrajectory:
                 vals = [float(v) for v in parts[1:]]
             except ValueError:
                 raise GraphfuseError(f"{path}:{lineno}: fields must be numbers, found '{line}'") from None
+            if not all(np.isfinite(vals)):
+                raise GraphfuseError(f"{path}:{lineno}: fields must be finite numbers, found '{line}'")
+            if float(np.linalg.norm(vals[3:])) < 1e-6:
+                raise GraphfuseError(f"{path}:{lineno}: quaternion qx qy qz qw is zero, not a rotation")
             pos.append(vals[:3])
             quat.append(vals[3:])
     return TumTrajectory(np.array(t, np.int64), np.array(pos, float).reshape(-1, 3),

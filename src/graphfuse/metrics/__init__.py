@@ -17,6 +17,7 @@ Modules, by role (everything is re-exported here: `from graphfuse.metrics import
 - truth: Truth, truth_from_recording                      - association: associate (time association), pose_error
 - trajectory: SE(2) alignment, ATE, RPE, heading error   - consistency: chi-square bands, NEES, coverage
 - innovations: NIS, innovation bias and whiteness        - dynamics: turn lag, dropout recovery, bias error, age
+- endpoint: the end-point error against a target (a peer's regression criterion; no truth needed)
 - evaluation: TrajectoryMetrics / evaluate_states, Metrics / evaluate (the records' annotations resolve there)
 """
 from __future__ import annotations
@@ -36,6 +37,7 @@ from graphfuse.metrics.dynamics import (bias_error, BiasError, dropout_recovery,
                                         recovery_time, transform_age, TransformAge, turn_lag, turn_lag_signals,
                                         TurnLag, yaw_rate, _age_summary as _age_summary,
                                         _rate_from_yaw as _rate_from_yaw)
+from graphfuse.metrics.endpoint import end_point, EndPoint, EndTarget
 from graphfuse.metrics.evaluation import evaluate, evaluate_states, Metrics, TrajectoryMetrics, XY_YAW
 
 __all__ = [
@@ -45,5 +47,5 @@ __all__ = [
     "SIGMA_MASS", "autocorrelation", "innovation_components", "innovation_stats", "InnovationStats", "nis_stats",
     "NisStats", "bias_error", "BiasError", "dropout_recovery", "DropoutRecovery", "Recovery", "recovery_time",
     "transform_age", "TransformAge", "turn_lag", "turn_lag_signals", "TurnLag", "yaw_rate", "evaluate",
-    "evaluate_states", "Metrics", "TrajectoryMetrics", "XY_YAW",
+    "evaluate_states", "Metrics", "TrajectoryMetrics", "XY_YAW", "end_point", "EndPoint", "EndTarget",
 ]

@@ -14,6 +14,7 @@ from graphfuse.metrics.association import Association, associate, pose_error
 from graphfuse.metrics.consistency import Consistency, Coverage, consistency, coverage, nees_values
 from graphfuse.metrics.dynamics import (BiasError, DropoutRecovery, TransformAge, TurnLag, bias_error,
                                         dropout_recovery, transform_age, turn_lag)
+from graphfuse.metrics.endpoint import EndPoint, EndTarget, end_point
 from graphfuse.metrics.innovations import InnovationStats, NisStats, innovation_components, nis_stats
 from graphfuse.metrics.options import EvaluationOptions
 from graphfuse.metrics.records import _Record, _series, to_json
@@ -40,6 +41,7 @@ class TrajectoryMetrics(_Record):
     accel_bias: BiasError | None = None
     skipped: dict = field(default_factory=dict)     # metric -> why it does not apply
     series: dict = _series()                        # t, err (N,6), sigma (N,6), nees, bias series
+    end_point: EndPoint | None = None               # against an end-point target (recordings without truth)
 
 
 def evaluate_states(states: StateTable, truth: Truth, options: EvaluationOptions | None = None) -> TrajectoryMetrics:
@@ -106,19 +108,31 @@ class Metrics(_Record):
         return to_json(self, series, indent)
 
 
-def evaluate(log: EstimateLog, truth: Recording, options: EvaluationOptions | None = None,
-             inputs: Recording | None = None) -> Metrics:
-    """All metrics that apply to `log` against the ground-truth Recording (topics under /ground_truth/).
-    `inputs` (the estimator's input Recording) enables the transform age; `log.smoothed` is judged separately."""
+def evaluate(log: EstimateLog, truth: Recording | Truth | None, options: EvaluationOptions | None = None,
+             inputs: Recording | None = None, target: EndTarget | None = None) -> Metrics:
+    """All metrics that apply to `log` against the ground-truth Recording (topics under /ground_truth/), or a
+    Truth (e.g. from a TUM file), or none (a recording without truth: NIS, innovations and, with an end-point
+    `target`, the end-point error). `inputs` (the estimator's input Recording) enables the transform age;
+    `log.smoothed` is judged separately."""
     o = options or EvaluationOptions()
-    tr = truth_from_recording(truth, o)
-    m = Metrics(log.estimator, log.frame, tr.frame, o.to_dict())
-    if tr.frame and log.frame and tr.frame != log.frame:
+    tr = truth if isinstance(truth, Truth) or truth is None else truth_from_recording(truth, o)
+    m = Metrics(log.estimator, log.frame, tr.frame if tr is not None else "", o.to_dict())
+    if tr is not None and tr.frame and log.frame and tr.frame != log.frame:
         m.skipped["frame"] = (f"estimate frame '{log.frame}' differs from truth frame '{tr.frame}': compared "
                               f"as if equal; see ate_se2 for the aligned error")
-    m.online = evaluate_states(log.states, tr, o)
-    if log.smoothed is not None and len(log.smoothed):
-        m.smoothed = evaluate_states(log.smoothed, tr, o)
+    smoothed = log.smoothed is not None and len(log.smoothed)
+    if tr is not None:
+        m.online = evaluate_states(log.states, tr, o)
+        if smoothed:
+            m.smoothed = evaluate_states(log.smoothed, tr, o)
+    else:
+        m.online = TrajectoryMetrics(skipped={"all": "no reference trajectory"})
+        if smoothed:
+            m.smoothed = TrajectoryMetrics(skipped={"all": "no reference trajectory"})
+    if target is not None:
+        m.online.end_point = end_point(log.states, target)
+        if smoothed:
+            m.smoothed.end_point = end_point(log.smoothed, target)
     inn = log.innovations
     if inn is not None and len(inn):
         for sensor in sorted(set(inn.sensor.tolist())):
