@@ -24,6 +24,9 @@ Columns (online estimate):
 - resets: the smoother's failure resets (a failure test tripped and it restarted from the last good keyframe);
   None for estimators without failure detection
 - runtime_s: estimator run time (wall clock; the only column that differs between identical runs)
+- end_error_m, end_error_xy_m, end_tolerance_m, end_within, end_error_smoothed_m: a recording's end-point target
+  (a peer's pass criterion): distance of the last online (and smoothed) position from it, 3D and in the plane,
+  the tolerance, and whether the online end is within it
 """
 from __future__ import annotations
 
@@ -64,6 +67,11 @@ NUMBER_COLUMNS = {
     "resets": "resets",
     "check_warn": "check.faulted.summary.warn",
     "check_error": "check.faulted.summary.error",
+    "end_error_m": "metrics.online.end_point.error_m",
+    "end_error_xy_m": "metrics.online.end_point.error_xy_m",
+    "end_tolerance_m": "metrics.online.end_point.tolerance_m",
+    "end_within": "metrics.online.end_point.within",
+    "end_error_smoothed_m": "metrics.smoothed.end_point.error_m",
 }
 # The per-sensor columns read these (a '*' is any sensor / variable / dimension).
 SOURCE_PATHS = {
@@ -161,7 +169,7 @@ def build_summary(results_dir: str | Path) -> dict:
         rows.append(row)
     return {"study": st["name"], "description": st.get("description", ""), "scenarios": st["scenarios"],
             "faults": [f["name"] for f in st["faults"]], "estimators": st["estimators"], "notes": st["notes"],
-            "not_applicable": st.get("not_applicable", []), "rows": rows}
+            "not_applicable": st.get("not_applicable", []), "rows": rows, "recordings": st.get("recordings", [])}
 
 
 # --------------------------------------------------------------------------------------------- markdown
@@ -202,6 +210,8 @@ MD_COLUMNS = [
      f"{1000 * r['gyro_bias_error_z']:+.2f} (±{_f(r.get('gyro_bias_sigma_z'), '{:.2f}', 1000.0)})"),
     ("resets", lambda r: "–" if r.get("resets") is None else str(r["resets"])),
     ("runtime s", lambda r: _f(r.get("runtime_s"), "{:.2f}")),
+    ("end error m (tolerance)", lambda r: "–" if r.get("end_error_m") is None else
+     f"{r['end_error_m']:.4f} ({_f(r.get('end_tolerance_m'), '{:.4f}')}, {'within' if r.get('end_within') else 'beyond'})"),
 ]
 
 

@@ -32,6 +32,7 @@ class JobInfo:
     config: str | None = None
     options: dict[str, Any] = field(default_factory=dict)
     code_version: str = ""
+    reference: dict[str, Any] = field(default_factory=dict)     # a recording's reference (ReferenceSpec)
 
 
 @dataclass

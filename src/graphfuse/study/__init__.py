@@ -24,6 +24,16 @@ what was found):
     [fault.estimator.ekf]                  # a config variant for this case (overrides the base config/options)
     options = { imu_variance_scale = 10.0 }
 
+    [[recording]]                          # a recorded bag (ROS 1 or ROS 2); `scenarios` may then be empty
+    name = "jackal_test2"                  # results/<study>/<name>/recorded/<estimator>/
+    bag = "../../shared/data/robot_localization/test2.bag"   # relative to this file; absent: skipped with a note
+    estimators = ["ekf", "smoother"]
+    [recording.estimator.ekf]              # config / options / entry, as [estimator.X]
+    config = "../../shared/data/robot_localization/test_ekf_localization_node_bag2.yaml"
+    [recording.reference]                  # optional: one trajectory (truth_topic = "/topic" of the bag, split off
+    target = [1.0206, 3.4292, 0.7419]      # before the estimator runs, or tum = "file.tum") and/or an end-point
+    tolerance = 0.1383                     # target with its tolerance (m); frame, what: what the reference is
+
 A case that only changes estimator configs (no `inject`) does not apply to an estimator it gives no variant for:
 that cell is reported as "n/a", never silently run as a copy of the nominal case.
 
@@ -47,6 +57,7 @@ from graphfuse.study.executors import DaskExecutor, LocalExecutor
 from graphfuse.study.job import JOB_FILES, NS, event_windows, make_bag, run_job
 from graphfuse.study.plan import _CODE_CACHE as _CODE_CACHE
 from graphfuse.study.plan import (
+    RECORDED,
     BagJob,
     Job,
     Plan,
@@ -66,11 +77,15 @@ from graphfuse.study.spec import (
     EVALUATION_SCHEMA,
     FAULT_SCHEMA,
     PACKAGE_DIR,
+    RECORDING_SCHEMA,
+    REFERENCE_SCHEMA,
     REPO_ROOT,
     STUDY_SCHEMA,
     VARIANT_SCHEMA,
     EstimatorSpec,
     FaultCase,
+    RecordingSpec,
+    ReferenceSpec,
     Study,
     find_default_study,
     load_study,
@@ -81,7 +96,7 @@ from graphfuse.study.spec import (
 __all__ = [
     "BagJob", "DEFAULT_STUDY", "DaskExecutor", "ESTIMATOR_SCHEMA", "EVALUATION_SCHEMA", "EstimatorSpec", "FAULT_SCHEMA",
     "FaultCase", "JOB_FILES", "Job", "LocalExecutor", "NS", "PACKAGE_DIR", "Plan", "REPO_ROOT", "RunResult",
-    "STUDY_SCHEMA", "Study", "VARIANT_SCHEMA", "code_version", "event_windows", "find_default_study", "is_done",
+    "STUDY_SCHEMA", "Study", "RECORDED", "RECORDING_SCHEMA", "REFERENCE_SCHEMA", "RecordingSpec", "ReferenceSpec", "VARIANT_SCHEMA", "code_version", "event_windows", "find_default_study", "is_done",
     "job_key", "load_estimator", "load_study", "make_bag", "named_toml", "plan_study", "read_metrics",
     "remove_stale_temporaries", "resolve_estimators", "run_job", "run_plan", "study_lock", "toml_names", "write_plan",
 ]

@@ -64,6 +64,9 @@ def run_job(job: Job) -> dict:
     from graphfuse.metrics import EvaluationOptions, evaluate
     from graphfuse.io.rl_params import RlParams
 
+    if job.recorded:
+        from graphfuse.study.recorded import run_recorded_job
+        return run_recorded_job(job)
     t_job = time.perf_counter()
     record = JobRecord(job=JobInfo(job.key, job.study, job.scenario, job.scenario_path, job.seed, job.fault,
                                    list(job.inject), job.estimator, job.entry, job.config_path, dict(job.options),

@@ -17,7 +17,9 @@ from graphfuse.atomic import atomic_write_text
 from graphfuse.config import ConfigError
 from graphfuse.errors import GraphfuseError
 from graphfuse.plain import to_plain
-from graphfuse.study.spec import REPO_ROOT, EstimatorSpec, FaultCase, Study
+from graphfuse.study.spec import REPO_ROOT, EstimatorSpec, FaultCase, RecordingSpec, Study
+
+RECORDED = "recorded"           # the case folder of a recording's jobs: results/<study>/<recording>/recorded/<est>/
 
 
 # --------------------------------------------------------------------------------------------- hashing
@@ -27,6 +29,19 @@ def _sha(data: bytes) -> str:
 
 def _file_sha(path: str | None) -> str:
     return _sha(Path(path).read_bytes()) if path else ""
+
+
+def _bag_sha(path: str) -> str:
+    """A bag's content hash: the file (ROS 1 bag, MCAP), or every file of a rosbag2 folder."""
+    p = Path(path)
+    h = hashlib.sha256()
+    for f in sorted(p.rglob("*")) if p.is_dir() else [p]:
+        if f.is_file():
+            h.update(str(f.relative_to(p) if p.is_dir() else f.name).encode() + b"\0")
+            with open(f, "rb") as fh:
+                for chunk in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(chunk)
+    return h.hexdigest()
 
 
 def _tree_hash(root: Path) -> str:
@@ -102,6 +117,8 @@ class Job:
     out_dir: str
     bag_path: str
     key: str = ""
+    reference: str = ""           # a recording's reference (ReferenceSpec as sorted JSON); "" for a scenario
+    recorded: bool = False        # a recorded bag (scenario/scenario_path are the recording's name and bag)
 
     @property
     def label(self) -> str:
@@ -118,6 +135,7 @@ class Plan:
     not_applicable: list[tuple[str, str]]   # (fault, estimator)
     scenario_names: list[str]
     estimators: list[str]
+    recordings: list[RecordingSpec] = dataclasses.field(default_factory=list)    # the ones that run
 
 
 def _scenario_name(path: str) -> str:
@@ -161,8 +179,8 @@ def resolve_estimators(study: Study) -> tuple[list[str], dict[str, str], list[st
 
 def plan_study(study: Study, results_root: str | Path = "results") -> Plan:
     results_dir = Path(results_root).resolve() / study.name
-    names, entries, notes = resolve_estimators(study)
-    if not names:
+    names, entries, notes = resolve_estimators(study) if study.scenarios else ([], {}, [])
+    if study.scenarios and not names:
         raise GraphfuseError(f"{study.path}: no estimator to run" + (f" ({'; '.join(notes)})" if notes else ""))
     jobs, bags, na = [], {}, []
     scen_names = []
@@ -196,7 +214,47 @@ def plan_study(study: Study, results_root: str | Path = "results") -> Plan:
                     jobs.append(_with_key(job))
     for f, e in na:
         notes.append(f"case '{f}' does not apply to '{e}': it changes estimator configs and has no variant for it")
-    return Plan(study, results_dir, jobs, list(bags.values()), notes, na, scen_names, names)
+    rec_jobs, recordings = _recording_jobs(study, results_dir, scen_names, notes)
+    jobs += rec_jobs
+    names = names + [j.estimator for j in rec_jobs if j.estimator not in names]
+    if not jobs:
+        raise GraphfuseError(f"{study.path}: nothing to run" + (f" ({'; '.join(notes)})" if notes else ""))
+    return Plan(study, results_dir, jobs, list(bags.values()), notes, na, scen_names, names, recordings)
+
+
+def reference_json(rec: RecordingSpec) -> str:
+    return json.dumps(dataclasses.asdict(rec.reference), sort_keys=True) if rec.reference else ""
+
+
+def _recording_jobs(study: Study, results_dir: Path, scenario_names: list[str], notes: list[str]):
+    """One job per recording x estimator; a recording whose bag is absent, and an estimator that cannot be loaded,
+    are skipped with a note."""
+    jobs, running = [], []
+    for rec in study.recordings:
+        if rec.name in scenario_names:
+            raise ConfigError(f"{study.path}: recording '{rec.name}' has the name of a scenario of the study; "
+                              f"expected a name of its own (it is its results folder)")
+        if rec.missing:
+            notes.append(f"recording '{rec.name}' skipped: {rec.missing}")
+            continue
+        ran = False
+        for est in rec.estimators:
+            spec = rec.estimator_specs.get(est) or EstimatorSpec(est)
+            try:
+                load_estimator(est, spec.entry)
+            except Exception as e:
+                notes.append(f"recording '{rec.name}': estimator '{est}' skipped: it could not be loaded "
+                             f"({type(e).__name__}: {' '.join(str(e).split())})")
+                continue
+            job = Job(study.name, rec.name, rec.bag, 0, RECORDED, (), est, spec.entry or _entry_of(est), spec.config,
+                      tuple(sorted(spec.options.items())), tuple(sorted(study.evaluation.items())),
+                      str(results_dir / rec.name / RECORDED / est), rec.bag, reference=reference_json(rec),
+                      recorded=True)
+            jobs.append(_with_key(job))
+            ran = True
+        if ran:
+            running.append(rec)
+    return jobs, running
 
 
 def _substitute(value, scenario_path: str):
@@ -205,10 +263,14 @@ def _substitute(value, scenario_path: str):
 
 
 def job_key(job: Job) -> str:
-    inputs = {"scenario": _file_sha(job.scenario_path), "seed": job.seed, "inject": list(job.inject),
+    scenario = _bag_sha(job.scenario_path) if job.recorded else _file_sha(job.scenario_path)
+    inputs = {"scenario": scenario, "seed": job.seed, "inject": list(job.inject),
               "estimator": job.estimator, "entry": job.entry, "config": _file_sha(job.config_path),
               "options": [list(p) for p in job.options], "evaluation": [list(p) for p in job.evaluation],
               "code": code_version(job.entry)}
+    if job.recorded:
+        ref = json.loads(job.reference) if job.reference else {}
+        inputs.update(reference=ref, reference_tum=_file_sha(ref.get("tum")))
     return _sha(json.dumps(inputs, sort_keys=True, default=str).encode())[:20]
 
 
@@ -246,12 +308,29 @@ def _fault_json(f: FaultCase) -> dict:
     return d
 
 
+def _beside_path(path: str) -> str:
+    """Relative to the repository even outside it (../shared/data/...: the real data lies beside the repository)."""
+    try:
+        return os.path.relpath(path, REPO_ROOT)
+    except ValueError:
+        return str(path)
+
+
+def _recording_json(rec: RecordingSpec) -> dict:
+    ref = dataclasses.asdict(rec.reference) if rec.reference else None
+    if ref and ref.get("tum"):
+        ref["tum"] = _beside_path(ref["tum"])
+    return {"name": rec.name, "bag": _beside_path(rec.bag), "description": rec.description,
+            "estimators": rec.estimators, "case": RECORDED, "reference": ref}
+
+
 def write_plan(plan: Plan) -> None:
     """results/<study>/study.json: what the study is, so `graphfuse report` and the summary need only the folder."""
     data = {"name": plan.study.name, "file": _display_path(plan.study.path), "description": plan.study.description,
             "scenarios": plan.scenario_names, "faults": [_fault_json(f) for f in plan.study.faults],
             "estimators": plan.estimators, "notes": plan.notes,
             "not_applicable": [list(p) for p in plan.not_applicable],
+            "recordings": [_recording_json(r) for r in plan.recordings],
             "jobs": [{"scenario": j.scenario, "seed": j.seed, "fault": j.fault, "estimator": j.estimator,
                       "dir": os.path.relpath(j.out_dir, plan.results_dir), "key": j.key} for j in plan.jobs]}
     atomic_write_text(plan.results_dir / "study.json", json.dumps(to_plain(data), indent=1, sort_keys=True))

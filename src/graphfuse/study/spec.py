@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from graphfuse.config import B, ConfigError, F, I, L, S, load_toml, validate
+from graphfuse.config import B, ConfigError, F, I, L, S, V, load_toml, validate
 from graphfuse.errors import GraphfuseError
 
 PACKAGE_DIR = Path(__file__).resolve().parents[1]     # src/graphfuse (this file is src/graphfuse/study/spec.py)
@@ -29,6 +29,10 @@ EVALUATION_SCHEMA = {
     "lag_max_s": F(1.0, min=1e-3, max=60.0), "recovery_quantile": F(1.0, min=0.5, max=1.0),
     "recovery_hold_s": F(1.0, min=0.0, max=600.0),
 }
+RECORDING_SCHEMA = {"name": S(), "bag": S(), "description": S(""), "estimators": L(), "estimator": None,
+                    "reference": None}
+REFERENCE_SCHEMA = {"truth_topic": S(""), "tum": S(""), "target": V(None, None), "tolerance": F(None, min=0.0),
+                    "frame": S(""), "what": S("")}
 _SAFE_NAME = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-+."
 
 
@@ -50,6 +54,31 @@ class FaultCase:
 
 
 @dataclass
+class ReferenceSpec:
+    """What a recording is judged against: a trajectory (a topic of the bag, split off before the estimator runs
+    like /ground_truth/*, or a TUM file) and/or an end-point target with its tolerance (a peer's regression
+    criterion: the last position within `tolerance_m` of `target`)."""
+    truth_topic: str = ""
+    tum: str | None = None              # absolute path
+    target: list[float] | None = None   # [x, y] or [x, y, z] in `frame`
+    tolerance_m: float | None = None
+    frame: str = ""
+    what: str = ""                      # what the reference is (a peer's output, a motion-capture system, ...)
+
+
+@dataclass
+class RecordingSpec:
+    """A recorded bag in a study: run with each of `estimators` (their configs in `estimator_specs`)."""
+    name: str
+    bag: str                            # absolute path; may not exist (then `missing` says so)
+    description: str
+    estimators: list[str]
+    estimator_specs: dict               # name -> EstimatorSpec
+    reference: ReferenceSpec | None = None
+    missing: str = ""                   # why it cannot run (its bag is absent); "" when it can
+
+
+@dataclass
 class Study:
     name: str
     path: str
@@ -61,6 +90,7 @@ class Study:
     faults: list[FaultCase]
     evaluation: dict
     workers: int = 2
+    recordings: list[RecordingSpec] = field(default_factory=list)
 
 
 def _where(path: Path, key: str) -> str:
@@ -109,15 +139,17 @@ def load_study(path: str | Path) -> Study:
     path = Path(path).resolve()
     doc = load_toml(path)
     base = path.parent
-    top = {k: v for k, v in doc.items() if k not in ("estimator", "fault", "evaluation")}
+    top = {k: v for k, v in doc.items() if k not in ("estimator", "fault", "evaluation", "recording")}
     for k in top:
         if k not in STUDY_SCHEMA:
             raise ConfigError(f"{path}: unknown key '{k}' (known keys: "
-                              f"{', '.join(sorted([*STUDY_SCHEMA, 'estimator', 'fault', 'evaluation']))})")
-    top = validate({"name": path.stem.removeprefix("study_"), **top}, STUDY_SCHEMA, str(path))
+                              f"{', '.join(sorted([*STUDY_SCHEMA, 'estimator', 'fault', 'evaluation', 'recording']))})")
+    top = validate({"name": path.stem.removeprefix("study_"), "scenarios": [], **top}, STUDY_SCHEMA, str(path))
     _check_name(top["name"], _where(path, "name"))
-    if not top["scenarios"]:
-        raise ConfigError(f"{path}: scenarios: expected a non-empty list of scenario files, found []")
+    recordings = _recordings(doc.get("recording", []), path)
+    if not top["scenarios"] and not recordings:
+        raise ConfigError(f"{path}: scenarios: expected a non-empty list of scenario files (or [[recording]] "
+                          f"entries), found []")
     scenarios = []
     for i, s in enumerate(top["scenarios"]):
         if not isinstance(s, str):
@@ -175,7 +207,73 @@ def load_study(path: str | Path) -> Study:
         faults.append(FaultCase(name, f["description"], inject, variants))
     evaluation = validate(doc.get("evaluation", {}), EVALUATION_SCHEMA, _where(path, "evaluation"))
     return Study(top["name"], str(path), top["description"], scenarios, seeds, names, specs, faults, evaluation,
-                 top["workers"])
+                 top["workers"], recordings)
+
+
+def _recordings(items, path: Path) -> list[RecordingSpec]:
+    """The [[recording]] entries. A recording whose bag is absent is kept with `missing` set (the plan skips it
+    with a note), and its other files are not required then (they usually live beside the bag)."""
+    if not isinstance(items, list):
+        raise ConfigError(f"{path}: recording: expected an array of tables ([[recording]]), found "
+                          f"{type(items).__name__}")
+    base, out, seen = path.parent, [], set()
+    for i, item in enumerate(items):
+        where = _where(path, f"recording[{i}]")
+        item = _table(item, where)
+        if not set(item) <= set(RECORDING_SCHEMA):
+            _unknown(item, RECORDING_SCHEMA, where)
+        r = validate({k: x for k, x in item.items() if k not in ("estimator", "reference")},
+                     {k: s for k, s in RECORDING_SCHEMA.items() if s is not None}, where)
+        name = _check_name(r["name"], f"{where}.name")
+        if name in seen:
+            raise ConfigError(f"{where}.name: expected a unique recording name, found a second '{name}'")
+        seen.add(name)
+        bag = Path(r["bag"]) if Path(r["bag"]).is_absolute() else base / r["bag"]
+        missing = "" if bag.exists() else f"its bag {r['bag']} ({bag.resolve()}) does not exist"
+        files = (lambda text, w: str((base / text).resolve())) if missing else \
+            (lambda text, w: _rel_path(base, text, w))
+        names = []
+        for j, e in enumerate(r["estimators"]):
+            if not isinstance(e, str) or not e or e == "*":
+                raise ConfigError(f"{where}.estimators[{j}]: expected an estimator name, found {e!r}")
+            names.append(e)
+        if not names:
+            raise ConfigError(f"{where}.estimators: expected a non-empty list of estimator names, found []")
+        specs = {}
+        for est, value in _table(item.get("estimator", {}), f"{where}.estimator").items():
+            w = f"{where}.estimator.{est}"
+            v = _table(value, w)
+            if not set(v) <= set(ESTIMATOR_SCHEMA):
+                _unknown(v, ESTIMATOR_SCHEMA, w)
+            if est not in names:
+                raise ConfigError(f"{w}: expected one of the recording's estimators ({', '.join(names)}), "
+                                  f"found '{est}'")
+            checked = validate({k: x for k, x in v.items() if k != "options"}, {"config": S(""), "entry": S("")}, w)
+            specs[est] = EstimatorSpec(est, files(checked["config"], f"{w}.config") if checked["config"] else None,
+                                       _options(v.get("options"), f"{w}.options"), checked["entry"])
+        reference = None
+        if "reference" in item:
+            reference = _reference(_table(item["reference"], f"{where}.reference"), f"{where}.reference", files)
+        out.append(RecordingSpec(name, str(bag.resolve()), r["description"], names, specs, reference, missing))
+    return out
+
+
+def _reference(doc: dict, where: str, files) -> ReferenceSpec:
+    ref = validate(doc, REFERENCE_SCHEMA, where)
+    if ref["truth_topic"] and ref["tum"]:
+        raise ConfigError(f"{where}: expected one reference trajectory (truth_topic or tum), found both")
+    if (ref["target"] is None) != (ref["tolerance"] is None):
+        raise ConfigError(f"{where}: expected target and tolerance together, found only "
+                          f"{'target' if ref['tolerance'] is None else 'tolerance'}")
+    if ref["target"] is not None and len(ref["target"]) not in (2, 3):
+        raise ConfigError(f"{where}.target: expected [x, y] or [x, y, z], found {len(ref['target'])} numbers")
+    if not (ref["truth_topic"] or ref["tum"] or ref["target"] is not None):
+        raise ConfigError(f"{where}: expected truth_topic, tum or target + tolerance, found none of them")
+    if ref["truth_topic"] and not ref["truth_topic"].startswith("/"):
+        raise ConfigError(f"{where}.truth_topic: expected a topic name starting with '/', found "
+                          f"'{ref['truth_topic']}'")
+    return ReferenceSpec(ref["truth_topic"], files(ref["tum"], f"{where}.tum") if ref["tum"] else None,
+                         ref["target"], ref["tolerance"], ref["frame"], ref["what"])
 
 
 def _unknown(doc: dict, schema: dict, where: str):
