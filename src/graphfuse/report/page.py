@@ -22,6 +22,7 @@ from graphfuse.report.figures import (
     fig_particle_cloud,
     fig_trajectory,
 )
+from graphfuse.report.recordings import is_recorded, recording_sections
 from graphfuse.summary import build_summary, table_rows
 
 
@@ -106,7 +107,7 @@ def build_report(results_dir: str | Path, progress=None, workers: int = 1) -> st
               "bands are per-sample two-sided 95 % chi-square bands. Grey spans on time plots: dropout windows; grey lines: kidnaps.</p>",
               _table_html(summary)]
     groups: dict[tuple, list[dict]] = {}
-    for r in summary["rows"]:
+    for r in (r for r in summary["rows"] if not is_recorded(summary, r)):    # recordings: their own sections
         groups.setdefault((r["scenario"], r["fault"], r.get("seed")), []).append(r)
     tasks = [(str(results_dir), scen, fault, seed, rows, desc.get(fault, {}), summary.get("not_applicable", []),
               len({r.get("seed") for r in summary["rows"] if r["scenario"] == scen}) > 1)
@@ -132,6 +133,7 @@ def build_report(results_dir: str | Path, progress=None, workers: int = 1) -> st
             if progress:
                 progress(i + 1, len(tasks))
     parts += sections
+    parts += recording_sections(results_dir, summary)
     parts.append("</body></html>")
     return "\n".join(parts)
 
