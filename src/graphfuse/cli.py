@@ -16,6 +16,7 @@ COMMANDS = [
     "graphfuse.commands.info",
     "graphfuse.commands.estimate",
     "graphfuse.commands.compare",
+    "graphfuse.commands.evaluate",
     "graphfuse.commands.fault",
     "graphfuse.commands.check",
     "graphfuse.commands.run",
