@@ -97,7 +97,8 @@ def build_findings(summary: dict) -> dict:
         matrices[s] = m
     statements = (_fault_statements(matrices, faults) + _consistency_statements(matrices)
                   + _bias_statements(by, scenarios, estimators) + _heading_statements(by, scenarios, estimators)
-                  + _dropout_statements(by, scenarios, estimators) + _smoothness_statements(by, scenarios, estimators))
+                  + _dropout_statements(by, scenarios, estimators) + _smoothness_statements(by, scenarios, estimators)
+                  + _recording_statements(summary, ok))
     return {"thresholds": dict(THRESHOLDS), "nees_band": list(chi2_band(3, 1, THRESHOLDS["confidence"])),
             "matrices": matrices, "statements": statements}
 
@@ -245,6 +246,25 @@ def _smoothness_statements(by: dict, scenarios: list, estimators: list) -> list[
     return out
 
 
+def _recording_statements(summary: dict, ok: list[dict]) -> list[dict]:
+    """A recorded bag (no ground truth): each estimator's end point against the reference target."""
+    out = []
+    for rec in summary.get("recordings") or []:
+        for r in (r for r in ok if r["scenario"] == rec["name"] and r["fault"] == rec.get("case")):
+            err, tol = _num(r.get("end_error_m")), _num(r.get("end_tolerance_m"))
+            if err is None or tol is None:
+                continue
+            band = _num(r.get("nis_in_band"))
+            text = (f"{r['estimator']} on the recording {rec['name']} ends {err:.4f} m from the reference target, "
+                    f"{'within' if err <= tol else 'outside'} its tolerance of {tol:g} m"
+                    + (f"; {100 * band:.0f} % of its innovations in their band" if band is not None else ""))
+            out.append({"kind": "recording", "estimator": r["estimator"], "recording": rec["name"], "text": text,
+                        "numbers": {"end_error_m": err, "tolerance_m": tol, "within": err <= tol},
+                        "evidence": [{"scenario": rec["name"], "fault": rec.get("case"), "estimator": r["estimator"],
+                                      "anchor": f"recording-{rec['name']}"}]})
+    return out
+
+
 # --------------------------------------------------------------------------------------------- text
 VERDICT_MARK = {"consistent": "✓", "overconfident": "▲ over", "too cautious": "▽ cautious", None: ""}
 LEGEND = ("cells: ATE on nominal, else ATE ratio to the same estimator's nominal (colour: ≤1.2 green, ≤2 yellow, "
@@ -266,7 +286,7 @@ def cell_text(fault: str, c: dict) -> str:
 
 def findings_markdown(findings: dict, faults: list[str]) -> list[str]:
     lines = ["## Findings", ""] + [f"- {st['text']}" for st in findings["statements"]] + [""]
-    for scen, m in findings["matrices"].items():
+    for scen, m in ((s, m) for s, m in findings["matrices"].items() if m):
         cases = [f for f in faults if any(f in cells for cells in m.values())]
         lines += [f"### {scen}: estimator × case", "", "| estimator | " + " | ".join(cases) + " |",
                   "|" + "|".join("---" for _ in range(len(cases) + 1)) + "|"]
@@ -274,4 +294,4 @@ def findings_markdown(findings: dict, faults: list[str]) -> list[str]:
             lines.append(f"| {est} | " + " | ".join(cell_text(f, cells[f]) if f in cells else "n/a"
                                                     for f in cases) + " |")
         lines.append("")
-    return lines + [LEGEND, ""]
+    return lines + ([LEGEND, ""] if any(findings["matrices"].values()) else [])

@@ -31,7 +31,7 @@ def findings_html(findings: dict, faults: list[str]) -> str:
     for st in findings["statements"]:
         parts.append(f"<li class='{html.escape(st['kind'])}'>{html.escape(st['text'])}{_ev_links(st)}</li>")
     parts.append("</ul>")
-    for scen, m in findings["matrices"].items():
+    for scen, m in ((s, m) for s, m in findings["matrices"].items() if m):
         cases = [f for f in faults if any(f in cells for cells in m.values())]
         parts.append(f"<h3>{html.escape(scen)}: estimator × case</h3><table class='matrix'><tr><th>estimator</th>"
                      + "".join(f"<th><a href='#{html.escape(scen)}-{html.escape(f)}'>{html.escape(f)}</a></th>"
@@ -51,5 +51,6 @@ def findings_html(findings: dict, faults: list[str]) -> str:
                            f"{html.escape(cell_text(f, c))}</td>")
             parts.append("<tr>" + "".join(row) + "</tr>")
         parts.append("</table>")
-    parts.append(f"<p class='note'>{html.escape(LEGEND)}</p>")
+    if any(findings["matrices"].values()):
+        parts.append(f"<p class='note'>{html.escape(LEGEND)}</p>")
     return "\n".join(parts)

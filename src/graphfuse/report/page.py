@@ -24,6 +24,7 @@ from graphfuse.report.figures import (
     fig_particle_cloud,
     fig_trajectory,
 )
+from graphfuse.report.recordings import is_recorded, recording_sections
 from graphfuse.summary import build_summary, table_rows
 
 
@@ -43,8 +44,8 @@ def _table_html(summary: dict) -> str:
     return "\n".join(out) + "</table>"
 
 
-def _contents_html(tasks: list) -> str:
-    """Links to every case section, one line per scenario, and to the full table."""
+def _contents_html(tasks: list, recordings: list[str]) -> str:
+    """Links to every case section, one line per scenario, to each recording's section and to the full table."""
     by_scen: dict[str, list] = {}
     for _, scen, fault, seed, *_ in tasks:
         by_scen.setdefault(scen, []).append((fault, seed))
@@ -54,6 +55,9 @@ def _contents_html(tasks: list) -> str:
         links = ", ".join(f"<a href='#{html.escape(anchor(scen, f))}'>{html.escape(f)}"
                           f"{f' (seed {seed})' if multi else ''}</a>" for f, seed in cases)
         lines.append(f"<li>{html.escape(scen)}: {links}</li>")
+    if recordings:
+        lines.append("<li>recordings: " + ", ".join(f"<a href='#recording-{html.escape(n)}'>{html.escape(n)}</a>"
+                                                     for n in recordings) + "</li>")
     return ("<h2 id='contents'>Cases</h2><ul class='contents'>" + "".join(lines)
             + "<li><a href='#all-numbers'>all numbers (the full table)</a></li></ul>")
 
@@ -122,7 +126,7 @@ def build_report(results_dir: str | Path, progress=None, workers: int = 1) -> st
     if summary.get("findings"):
         parts.append(findings_html(summary["findings"], summary["faults"]))
     groups: dict[tuple, list[dict]] = {}
-    for r in summary["rows"]:
+    for r in (r for r in summary["rows"] if not is_recorded(summary, r)):    # recordings: their own sections
         groups.setdefault((r["scenario"], r["fault"], r.get("seed")), []).append(r)
     tasks = [(str(results_dir), scen, fault, seed, rows, desc.get(fault, {}), summary.get("not_applicable", []),
               len({r.get("seed") for r in summary["rows"] if r["scenario"] == scen}) > 1)
@@ -147,8 +151,9 @@ def build_report(results_dir: str | Path, progress=None, workers: int = 1) -> st
             sections.append(_section(*t))
             if progress:
                 progress(i + 1, len(tasks))
-    parts.append(_contents_html(tasks))
+    parts.append(_contents_html(tasks, [r["name"] for r in summary.get("recordings") or []]))
     parts += sections
+    parts += recording_sections(results_dir, summary)
     parts += ["<h2 id='all-numbers'>All numbers</h2>", "<p class='note'>Online estimates. NEES on (x, y, yaw), "
               "honest ≈ 3; bands are per-sample two-sided 95 % chi-square bands. Grey spans on time plots: dropout "
               "windows; grey lines: kidnaps.</p>", _table_html(summary)]

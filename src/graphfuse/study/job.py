@@ -74,10 +74,12 @@ def run_job(job: Job) -> dict:
     from graphfuse.estimate_log import EstimateLog
     from graphfuse.faults import apply_faults
     from graphfuse.io.bag import read_bag
-    from graphfuse.io.tum import write_states_tum
     from graphfuse.metrics import EvaluationOptions, evaluate
     from graphfuse.io.rl_params import RlParams
 
+    if job.recorded:
+        from graphfuse.study.recorded import run_recorded_job
+        return run_recorded_job(job)
     t_job = time.perf_counter()
     record = JobRecord(job=JobInfo(job.key, job.study, job.scenario, job.scenario_path, job.seed, job.fault,
                                    list(job.inject), job.estimator, job.entry, job.config_path, dict(job.options),
@@ -114,7 +116,16 @@ def run_job(job: Job) -> dict:
                                      traceback=traceback.format_exc(limit=8))
         series = None
     record.job_wall_s = time.perf_counter() - t_job
-    with atomic_path(Path(job.out_dir)) as d:
+    write_job_folder(Path(job.out_dir), record, log, series)
+    return {"label": job.label, "status": record.status, "error": record.error}
+
+
+def write_job_folder(out_dir: Path, record: JobRecord, log, series: dict | None) -> None:
+    """The job folder, renamed into place complete: metrics.json, and with a result the full-rate trajectory TUM
+    files and the thinned plotting log and series (see PLOT_ROWS)."""
+    from graphfuse.io.tum import write_states_tum
+
+    with atomic_path(out_dir) as d:
         d.mkdir()
         if log is not None and series is not None:
             write_states_tum(d / "trajectory.tum", log.states, TUM_DECIMALS)
@@ -123,7 +134,6 @@ def run_job(job: Job) -> dict:
             log.thinned(PLOT_ROWS, PLOT_ROWS).save(d / "log.npz", single=True)
             np.savez_compressed(d / "series.npz", **_thinned_series(series, PLOT_ROWS))
         (d / "metrics.json").write_text(json.dumps(record.to_dict(), indent=1, sort_keys=True, allow_nan=False))
-    return {"label": job.label, "status": record.status, "error": record.error}
 
 
 def _diagnostic_counts(log) -> dict:
