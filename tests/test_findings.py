@@ -47,10 +47,22 @@ def test_a_fault_that_hurt_without_the_nis_showing_it_is_named_silent():
     assert not m["robust"]["imu_sign_flip"]["hurt"]
     assert m["silent"]["imu_sign_flip"]["verdict"] == "overconfident"
     flip = next(s for s in f["statements"] if s["kind"] == "fault" and s["fault"] == "imu_sign_flip")
-    assert flip["numbers"] == {"hurt": 2, "exposed": 1, "silent": 1, "absorbed": 1}
+    assert flip["numbers"] == {"hurt": 2, "exposed": 1, "silent": 1, "without_innovations": 0, "absorbed": 1,
+                               "made_overconfident": 1}
     assert "silent on loop" in flip["text"] and "smooth and wrong" in flip["text"]
     assert cell_text("imu_sign_flip", m["silent"]["imu_sign_flip"]) == "×30.00 ▲ over silent!"
     assert "| silent | 0.100 m ✓ | ×30.00 ▲ over silent! |" in findings_markdown(f, summary(rows)["faults"])
+
+
+def test_duplicated_evidence_that_leaves_the_ate_shows_as_overconfidence():
+    rows = [row("nominal", "a", 0.10, nees=3.0), row("imu_r_x10", "a", 0.09, nees=40.0),
+            row("nominal", "b", 0.10, nees=3.0, nis=None, band=None),
+            row("imu_r_x10", "b", 1.0, nees=3.0, nis=None, band=None)]
+    f = build_findings(summary(rows))
+    st = next(s for s in f["statements"] if s["kind"] == "fault" and s["fault"] == "imu_r_x10")
+    assert st["numbers"]["made_overconfident"] == 1 and "(mean NEES: a on loop 40)" in st["text"]
+    assert st["numbers"]["without_innovations"] == 1 and cell_text("imu_r_x10", f["matrices"]["loop"]["b"][
+        "imu_r_x10"]) == "×10.00 ✓ no NIS"
 
 
 def test_a_small_absolute_growth_is_not_harm():

@@ -70,6 +70,9 @@ def _cell(row: dict, nominal: dict | None) -> dict:
         cell["hurt"] = bool(ratio is not None and ratio >= THRESHOLDS["hurt_ratio"]
                             and ate - ate0 >= THRESHOLDS["hurt_min_m"])
         cell["exposed"] = exposed(row, nominal)
+        # duplicated evidence rarely moves the ATE; it shows as a covariance that claims too much
+        cell["made_overconfident"] = (cell["verdict"] == "overconfident"
+                                      and consistency_verdict(nominal.get("nees_mean")) != "overconfident")
     return cell
 
 
@@ -103,12 +106,20 @@ def build_findings(summary: dict) -> dict:
             "matrices": matrices, "statements": statements}
 
 
+def _grouped(items: list, value=None) -> str:
+    """(scenario, estimator, cell) items as 'est on s1, s2; est2 on s1' (with `value(cell)` after each scenario)."""
+    by: dict[str, list[str]] = {}
+    for s, e, c in items:
+        by.setdefault(e, []).append(s + (f" {value(c)}" if value else ""))
+    return "; ".join(f"{e} on {', '.join(v)}" for e, v in by.items())
+
+
 def _fault_statements(matrices: dict, faults: list) -> list[dict]:
     out = []
     for f in faults:
         if f == NOMINAL:
             continue
-        hurt, silent, shown, absorbed = [], [], [], []
+        hurt, silent, shown, untold, absorbed, overconfident = [], [], [], [], [], []
         for s, m in matrices.items():
             for e, cells in m.items():
                 c = cells.get(f)
@@ -116,9 +127,11 @@ def _fault_statements(matrices: dict, faults: list) -> list[dict]:
                     continue
                 if c["hurt"]:
                     hurt.append((s, e, c))
-                    (shown if c["exposed"] else silent if c["exposed"] is False else []).append((s, e, c))
+                    {True: shown, False: silent, None: untold}[c["exposed"]].append((s, e, c))
                 else:
                     absorbed.append((s, e, c))
+                if c.get("made_overconfident"):
+                    overconfident.append((s, e, c))
         if not hurt and not absorbed:
             continue
         n = len(hurt) + len(absorbed)
@@ -128,12 +141,18 @@ def _fault_statements(matrices: dict, faults: list) -> list[dict]:
             text += f", worst {worst[1]} on {worst[0]} (x{worst[2]['ratio']:.1f}, {worst[2]['ate_m']:.2f} m)"
             text += f"; innovations showed it in {len(shown)}, stayed silent in {len(silent)}"
             if silent:
-                text += " (" + ", ".join(f"{e} on {s}" for s, e, _ in silent) + ": smooth and wrong)"
+                text += f" ({_grouped(silent)}: smooth and wrong)"
+            if untold:
+                text += f", {len(untold)} without innovations to tell ({_grouped(untold)})"
         if absorbed:
             text += f"; absorbed by {len(absorbed)}"
+        if overconfident:
+            text += (f"; made {len(overconfident)} overconfident that were not on nominal data (mean NEES: "
+                     + _grouped(overconfident, lambda c: f"{c['nees_mean']:.3g}") + ")")
         out.append({"kind": "fault", "fault": f, "text": text,
                     "numbers": {"hurt": len(hurt), "exposed": len(shown), "silent": len(silent),
-                                "absorbed": len(absorbed)},
+                                "without_innovations": len(untold), "absorbed": len(absorbed),
+                                "made_overconfident": len(overconfident)},
                     "evidence": [_ev(s, f, e) for s, e, _ in hurt + absorbed]})
     return out
 
@@ -270,7 +289,7 @@ VERDICT_MARK = {"consistent": "✓", "overconfident": "▲ over", "too cautious"
 LEGEND = ("cells: ATE on nominal, else ATE ratio to the same estimator's nominal (colour: ≤1.2 green, ≤2 yellow, "
           "≤5 orange, beyond red); ✓ mean NEES inside the 95 % χ²(3) band, ▲ over = overconfident (above it), "
           "▽ cautious = too cautious (below it); NIS! = the fault hurt and the innovations showed it, "
-          "silent! = it hurt and they did not")
+          "silent! = it hurt and they did not, no NIS = it hurt and the estimator logs no innovations")
 
 
 def cell_text(fault: str, c: dict) -> str:
@@ -280,7 +299,7 @@ def cell_text(fault: str, c: dict) -> str:
     head = f"{c['ate_m']:.3f} m" if fault == NOMINAL or c["ratio"] is None else f"×{c['ratio']:.2f}"
     tail = [VERDICT_MARK[c["verdict"]]] if c["verdict"] else []
     if c.get("hurt"):
-        tail.append("NIS!" if c.get("exposed") else "silent!" if c.get("exposed") is False else "")
+        tail.append({True: "NIS!", False: "silent!", None: "no NIS"}[c.get("exposed")])
     return " ".join([head] + [t for t in tail if t])
 
 
