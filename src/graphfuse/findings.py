@@ -285,6 +285,19 @@ def _recording_statements(summary: dict, ok: list[dict]) -> list[dict]:
 
 
 # --------------------------------------------------------------------------------------------- text
+KIND_HEADINGS = {"fault": "Which faults hurt which estimator, and did its innovations show it",
+                 "consistency": "Was the uncertainty honest (nominal data)",
+                 "bias": "Gyro-bias recovery (nominal data)", "heading": "Heading drift (nominal data)",
+                 "dropout": "Recovery after the IMU dropout", "smoothness": "Smoothness: a 10x weaker IMU (R x10)",
+                 "recording": "Recorded bags against their reference"}
+
+
+def by_kind(statements: list[dict]) -> list[tuple[str, list[dict]]]:
+    """The statements under their headings, in KIND_HEADINGS order."""
+    return [(KIND_HEADINGS[k], [s for s in statements if s["kind"] == k]) for k in KIND_HEADINGS
+            if any(s["kind"] == k for s in statements)]
+
+
 VERDICT_MARK = {"consistent": "✓", "overconfident": "▲ over", "too cautious": "▽ cautious", None: ""}
 LEGEND = ("cells: ATE on nominal, else ATE ratio to the same estimator's nominal (colour: ≤1.2 green, ≤2 yellow, "
           "≤5 orange, beyond red); ✓ mean NEES inside the 95 % χ²(3) band, ▲ over = overconfident (above it), "
@@ -304,7 +317,9 @@ def cell_text(fault: str, c: dict) -> str:
 
 
 def findings_markdown(findings: dict, faults: list[str]) -> list[str]:
-    lines = ["## Findings", ""] + [f"- {st['text']}" for st in findings["statements"]] + [""]
+    lines = ["## Findings", ""]
+    for heading, sts in by_kind(findings["statements"]):
+        lines += [f"**{heading}**", ""] + [f"- {st['text']}" for st in sts] + [""]
     for scen, m in ((s, m) for s, m in findings["matrices"].items() if m):
         cases = [f for f in faults if any(f in cells for cells in m.values())]
         lines += [f"### {scen}: estimator × case", "", "| estimator | " + " | ".join(cases) + " |",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import html
 
-from graphfuse.findings import LEGEND, NOMINAL, cell_text
+from graphfuse.findings import LEGEND, NOMINAL, by_kind, cell_text
 
 # ATE ratio to the estimator's nominal -> cell colour (no harm, some, a lot, broken)
 RATIO_COLOURS = ((1.2, "#dff0d8"), (2.0, "#fcf3cf"), (5.0, "#fad7a0"), (float("inf"), "#f5b7b1"))
@@ -27,10 +27,12 @@ def _ev_links(st: dict) -> str:
 
 
 def findings_html(findings: dict, faults: list[str]) -> str:
-    parts = ["<h2 id='findings'>Findings</h2>", "<ul class='findings'>"]
-    for st in findings["statements"]:
-        parts.append(f"<li class='{html.escape(st['kind'])}'>{html.escape(st['text'])}{_ev_links(st)}</li>")
-    parts.append("</ul>")
+    parts = ["<h2 id='findings'>Findings</h2>"]
+    for heading, sts in by_kind(findings["statements"]):
+        parts.append(f"<h4>{html.escape(heading)}</h4><ul class='findings'>")
+        for st in sts:
+            parts.append(f"<li class='{html.escape(st['kind'])}'>{html.escape(st['text'])}{_ev_links(st)}</li>")
+        parts.append("</ul>")
     for scen, m in ((s, m) for s, m in findings["matrices"].items() if m):
         cases = [f for f in faults if any(f in cells for cells in m.values())]
         parts.append(f"<h3>{html.escape(scen)}: estimator × case</h3><table class='matrix'><tr><th>estimator</th>"
