@@ -77,9 +77,9 @@ def test_report_is_self_contained_with_every_plot(report):
     srcs = re.findall(r'<img [^>]*src="([^"]*)"', text)
     assert srcs and all(s.startswith("data:image/png;base64,") for s in srcs)
     assert not re.search(r'(src|href)="(https?:|//|file:)', text)
-    # two sections (nominal, dropout) x trajectory, error, NEES/NIS, innovations, bias
-    assert len(srcs) == 10
-    for title in ("trajectories", "errors", "NEES and NIS", "innovations", "gyro bias"):
+    # two sections (nominal, dropout) x trajectories, errors with NEES, innovations with NIS, gyro bias
+    assert len(srcs) == 8
+    for title in ("trajectories", "errors", "innovations", "gyro bias"):
         assert text.count(f'{title}"') == 2, title
     assert "<table>" in text and text.count("<tr>") == 3      # header + 2 rows
     assert "dropout windows / kidnaps (s from bag start): 12.0–22.0" in text
@@ -105,3 +105,111 @@ def test_the_browser_check_catches_a_broken_image(report, chromium, tmp_path):
 def test_report_command_names_a_missing_study(tmp_path, capsys):
     assert main(["report", "nothing-here", "--results", str(tmp_path)]) != 0
     assert "no results for study 'nothing-here'" in capsys.readouterr().err
+
+
+# ---- the figures themselves: no empty panels, the bias panel zoomed on the truth, the page small
+
+def _case_jobs(results_dir: Path, fault: str) -> list:
+    from graphfuse.report.figures import JobData
+    rows = [r for r in json.loads((results_dir / "summary.json").read_text())["rows"] if r["fault"] == fault]
+    return [j for j in (JobData(results_dir / r["dir"], r) for r in rows) if j.ok]
+
+
+def _fake_job(name: str, sensors: dict, bias=None, truth_bias=5e-3):
+    """A JobData without files: states, innovations per sensor ({topic: variable names}), a gyro-z bias
+    estimate (rad/s per state, with its sigma) and the truth; 100 s at 10 Hz."""
+    import numpy as np
+    from graphfuse.estimate_log import EstimateLog, InnovationTable, StateTable
+    from graphfuse.report.figures import JobData
+    n = 1001
+    t = np.arange(n, dtype=np.int64) * 100_000_000
+    pose = np.zeros((n, 6))
+    pose[:, 0] = np.linspace(0, 10, n)
+    b = np.full((n, 6), np.nan)
+    bc = np.full((n, 6, 6), np.nan)
+    if bias is not None:
+        b[:, 5], bc[:, 5, 5] = bias[0], bias[1] ** 2
+    states = StateTable(t, pose, np.tile(np.eye(6) * 1e-2, (n, 1, 1)), np.zeros((n, 6)), np.zeros((n, 6, 6)), b, bc)
+    rows = [(s, v) for s, v in sensors.items() for _ in range(n)]
+    m = len(rows)
+    rng = np.random.default_rng(0)
+    inn = InnovationTable(np.tile(t, len(sensors)), np.array([r[0] for r in rows]),
+                          np.array([",".join(r[1]) for r in rows]), rng.normal(size=(m, 3)) * 0.1,
+                          np.tile(np.eye(3) * 0.01, (m, 1, 1)), np.full(m, 3), rng.chisquare(3, m),
+                          np.ones(m, bool))
+    job = JobData.__new__(JobData)
+    job.folder, job.row, job.start_ns, job.windows = None, {"estimator": name}, 0, [[40.0, 50.0]]
+    job.metrics = {"status": "ok"}
+    job._log = EstimateLog(name, "odom", "base_link", states, inn, None, None, {})
+    err = np.zeros((n, 6))
+    err[:, 0] = 0.1 * np.sin(np.arange(n) / 50)
+    job._series = {"truth.t": t, "truth.pose": pose - err, "online.t": t, "online.err": err,
+                   "online.sigma": np.full((n, 6), 0.05), "online.nees": rng.chisquare(3, n),
+                   "truth.gyro_bias.t": t, "truth.gyro_bias": np.tile([0, 0, truth_bias], (n, 1))}
+    return job
+
+
+def _data_panels(fig) -> list:
+    return [ax for ax in fig.axes if ax.get_label() != "<colorbar>"]
+
+
+def _has_data(ax) -> bool:
+    from matplotlib.collections import LineCollection, PathCollection
+    return any(len(ln.get_xdata()) > 2 for ln in ax.lines) or \
+        any(isinstance(c, (LineCollection, PathCollection)) for c in ax.collections)
+
+
+def test_innovation_and_nis_panels_only_for_the_sensors_an_estimator_has():
+    from graphfuse.report.figures import draw_innovations
+    jobs = [_fake_job("a", {"/imu/data": ["vyaw", "_", "_"], "/wheel/odom": ["vx", "vy", "vyaw"]}),
+            _fake_job("b", {"/wheel/odom": ["vx", "vy", "vyaw"]}),
+            _fake_job("c", {})]
+    fig = draw_innovations(jobs)
+    panels = _data_panels(fig)
+    assert len(panels) == 2 * 3            # (a, imu), (a, wheel), (b, wheel): innovations + NIS each
+    assert all(_has_data(ax) for ax in panels)
+    assert not any(" c " in ax.get_title() or ax.get_title().startswith("c ") for ax in panels)
+
+
+def test_trajectory_small_multiples_with_the_legend_outside_the_data():
+    from graphfuse.report.figures import draw_trajectory
+    jobs = [_fake_job(f"e{i}", {}) for i in range(5)]
+    fig = draw_trajectory(jobs)
+    panels = _data_panels(fig)
+    assert len(panels) == 5 and all(_has_data(ax) for ax in panels)
+    assert all(ax.get_legend() is None for ax in panels) and fig.legends        # one figure legend, outside
+    assert any(ax.get_label() == "<colorbar>" for ax in fig.axes)
+
+
+def test_bias_panel_is_zoomed_on_the_truth_and_marks_a_runaway_estimate():
+    import numpy as np
+    from graphfuse.report.figures import bias_window, draw_bias
+    n = 1001
+    settle = 5e-3 * (1 - np.exp(-np.arange(n) / 100.0))         # 0 -> truth over ~10 s
+    good = _fake_job("good", {}, bias=(settle, np.full(n, 0.7e-3)))
+    away = _fake_job("away", {}, bias=(np.linspace(5e-3, -0.3, n), np.full(n, 0.7e-3)))      # runs to -300
+    none = _fake_job("none", {})
+    fig = draw_bias([good, away, none])
+    panels = _data_panels(fig)
+    assert len(panels) == 2                 # only the estimators with a bias state
+    for ax in panels:
+        lo, hi = ax.get_ylim()
+        assert lo < 5.0 < hi                                     # the truth, in mrad/s
+        assert hi - lo < 2 * max(8 * 0.7, 2 * 5.0, 2.0) * 1.2     # a few sigma, not +-300
+        assert "mrad/s" in (ax.get_ylabel() or panels[0].get_ylabel())
+    lo, hi = panels[0].get_ylim()
+    assert lo < 0.5 and hi > 5 + 2.8                             # the start-up transient and the settled band
+    assert any("leaves below" in t.get_text() for t in panels[1].texts)
+    lo, hi, settled = bias_window(np.full(10, 5.0), np.full(10, 5.0), np.full(10, 0.7))
+    assert settled == 0.7 and lo < 5 - 4 * 0.7 and hi > 5 + 4 * 0.7 and hi - lo < 8 * 0.7 * 1.2
+
+
+def test_no_figure_of_the_report_has_an_empty_panel(report):
+    from graphfuse.report import figures
+    for fault in ("nominal", "imu_dropout_10s"):
+        jobs = _case_jobs(report.parent, fault)
+        for draw in (figures.draw_trajectory, figures.draw_errors, figures.draw_innovations, figures.draw_bias):
+            fig = draw(jobs)
+            assert fig is not None, (fault, draw.__name__)
+            assert all(_has_data(ax) for ax in _data_panels(fig)), (fault, draw.__name__)
+            figures.png_bytes(fig)

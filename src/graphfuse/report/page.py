@@ -16,7 +16,6 @@ from graphfuse.atomic import atomic_write_text
 from graphfuse.report.figures import (
     JobData,
     fig_bias,
-    fig_consistency,
     fig_errors,
     fig_innovations,
     fig_particle_cloud,
@@ -70,18 +69,15 @@ def _section(results_dir: str, scen: str, fault: str, seed, rows: list[dict], ca
             parts.append(f"<p class='na'>{html.escape(e)}: n/a (this case has no config variant for it)</p>")
     if not jobs:
         return "\n".join(parts)
-    parts.append("<h3>Trajectories</h3>" + _img(fig_trajectory(jobs), f"{title} trajectories"))
-    parts.append("<h3>Error against time, ±3σ</h3>" + _img(fig_errors(jobs), f"{title} errors"))
-    parts.append("<h3>NEES and NIS against time</h3>" + _img(fig_consistency(jobs), f"{title} NEES and NIS"))
-    inn = fig_innovations(jobs)
-    if inn:
-        parts.append("<h3>Innovations per sensor</h3>" + _img(inn, f"{title} innovations"))
-    bias = fig_bias(jobs)
-    if bias:
-        parts.append("<h3>Gyro bias</h3>" + _img(bias, f"{title} gyro bias"))
-    cloud = fig_particle_cloud(jobs)
-    if cloud:
-        parts.append("<h3>Particle cloud</h3>" + _img(cloud, f"{title} particle cloud"))
+    figures = (("Trajectories against truth, coloured by position error", fig_trajectory, "trajectories"),
+               ("Error against time with ±3σ, and NEES", fig_errors, "errors"),
+               ("Innovations and NIS per sensor", fig_innovations, "innovations"),
+               ("Gyro-z bias against truth", fig_bias, "gyro bias"),
+               ("Particle cloud", fig_particle_cloud, "particle cloud"))
+    for heading, draw, alt in figures:
+        b64 = draw(jobs)
+        if b64:
+            parts.append(f"<h3>{html.escape(heading)}</h3>" + _img(b64, f"{title} {alt}"))
     return "\n".join(parts)
 
 
