@@ -249,7 +249,7 @@ def draw_trajectory(jobs: list[JobData], ncols: int = 3):
                 ax.plot(q[:, 0], q[:, 1], "--", color="k", lw=0.8, alpha=0.7, zorder=2)
                 view.append(q)
             _clip_view(ax, truth, np.concatenate(view))
-            ax.set_aspect("equal", adjustable="box")
+            ax.set_aspect("equal", adjustable="datalim")
             ax.set_title(title)
             if i // ncols == nrows - 1 or i + ncols >= len(jobs):
                 ax.set_xlabel("x (m)")
@@ -278,9 +278,10 @@ def _clip_view(ax, truth: np.ndarray, est: np.ndarray) -> None:
         lo, hi = np.minimum(lo, elo), np.maximum(hi, ehi)
     clipped = bool(np.any(lo < cap_lo) or np.any(hi > cap_hi))
     lo, hi = np.maximum(lo, cap_lo), np.minimum(hi, cap_hi)
-    pad = 0.04 * max(float((hi - lo).max()), 1.0)
-    ax.set_xlim(lo[0] - pad, hi[0] + pad)
-    ax.set_ylim(lo[1] - pad, hi[1] + pad)
+    ax.ignore_existing_data_limits = True       # the view: these bounds, widened to the panel by the aspect
+    ax.update_datalim(np.array([lo, hi]))
+    ax.margins(0.04)
+    ax.autoscale_view()
     if clipped:
         ax.text(0.01, 0.01, "estimate leaves the view", transform=ax.transAxes, fontsize=7, color="tab:red",
                 va="bottom", ha="left", bbox={"fc": "white", "ec": "none", "alpha": 0.7, "pad": 1})
@@ -375,6 +376,18 @@ def _innovation_panels(j: JobData) -> list[dict]:
     return out
 
 
+def _innovation_ylim(ax, lines) -> None:
+    """Symmetric y-limits set by the innovations (their 99.5th percentile magnitude), showing the ±2√S band
+    only up to three times that: a band far wider than the innovations would flatten them to a line."""
+    mags = [np.abs(y[np.isfinite(y)]) for _, y, _ in lines]
+    big = max((float(np.percentile(m, 99.5)) for m in mags if m.size), default=0.0)
+    bands = [2 * sd[np.isfinite(sd)] for _, _, sd in lines]
+    band = max((float(np.median(b)) for b in bands if b.size), default=0.0)
+    lim = 1.15 * max(big, min(band, 3 * big))
+    if lim > 0 and np.isfinite(lim):
+        ax.set_ylim(-lim, lim)
+
+
 def draw_innovations(jobs: list[JobData], confidence: float = 0.95, pairs_per_row: int = 2):
     """One pair of panels per (estimator, sensor it fused): the innovations with ±2√S, and the NIS with its
     per-sample χ² band (rejected measurements marked). Estimators without innovations get no panels."""
@@ -404,6 +417,7 @@ def draw_innovations(jobs: list[JobData], confidence: float = 0.95, pairs_per_ro
                     ax.fill_between(t[kk], -2 * sd[kk], 2 * sd[kk], color=col, alpha=0.12, lw=0)
                     ax.plot(t[k], y[k], ".", ms=1.5, color=col, label=name)
                 _shade(ax, j.windows)
+                _innovation_ylim(ax, p["lines"])
                 ax.set_title(f"{j.name} · {p['sensor']}: innovation")
                 ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), frameon=False, markerscale=5,
                           borderaxespad=0.1, handletextpad=0.1, handlelength=0.8, fontsize=6)
