@@ -159,6 +159,19 @@ def _has_data(ax) -> bool:
         any(isinstance(c, (LineCollection, PathCollection)) for c in ax.collections)
 
 
+def _nothing_cut(fig) -> None:
+    """Every panel (its title, tick labels, axis labels, legend, notes) and every figure legend and label lies
+    inside the figure: no label is cut off at the edge."""
+    fig.canvas.draw()
+    r = fig.canvas.get_renderer()
+    w, h = fig.bbox.width, fig.bbox.height
+    boxes = [(ax.get_label() or ax.get_title(), ax.get_tightbbox(r)) for ax in fig.axes]
+    boxes += [("legend", lg.get_window_extent(r)) for lg in fig.legends]
+    boxes += [(t.get_text()[:30], t.get_window_extent(r)) for t in fig.texts if t.get_text()]
+    for name, bb in boxes:
+        assert bb.x0 >= -1 and bb.y0 >= -1 and bb.x1 <= w + 1 and bb.y1 <= h + 1, (name, bb, w, h)
+
+
 def test_innovation_and_nis_panels_only_for_the_sensors_an_estimator_has():
     from graphfuse.report.figures import draw_innovations
     jobs = [_fake_job("a", {"/imu/data": ["vyaw", "_", "_"], "/wheel/odom": ["vx", "vy", "vyaw"]}),
@@ -169,6 +182,7 @@ def test_innovation_and_nis_panels_only_for_the_sensors_an_estimator_has():
     assert len(panels) == 2 * 3            # (a, imu), (a, wheel), (b, wheel): innovations + NIS each
     assert all(_has_data(ax) for ax in panels)
     assert not any(" c " in ax.get_title() or ax.get_title().startswith("c ") for ax in panels)
+    _nothing_cut(fig)
 
 
 def test_trajectory_small_multiples_with_the_legend_outside_the_data():
@@ -179,6 +193,7 @@ def test_trajectory_small_multiples_with_the_legend_outside_the_data():
     assert len(panels) == 5 and all(_has_data(ax) for ax in panels)
     assert all(ax.get_legend() is None for ax in panels) and fig.legends        # one figure legend, outside
     assert any(ax.get_label() == "<colorbar>" for ax in fig.axes)
+    _nothing_cut(fig)
 
 
 def test_bias_panel_is_zoomed_on_the_truth_and_marks_a_runaway_estimate():
@@ -200,6 +215,7 @@ def test_bias_panel_is_zoomed_on_the_truth_and_marks_a_runaway_estimate():
     lo, hi = panels[0].get_ylim()
     assert lo < 0.5 and hi > 5 + 2.8                             # the start-up transient and the settled band
     assert any("leaves below" in t.get_text() for t in panels[1].texts)
+    _nothing_cut(fig)
     lo, hi, settled = bias_window(np.full(10, 5.0), np.full(10, 5.0), np.full(10, 0.7))
     assert settled == 0.7 and lo < 5 - 4 * 0.7 and hi > 5 + 4 * 0.7 and hi - lo < 8 * 0.7 * 1.2
 
@@ -212,4 +228,4 @@ def test_no_figure_of_the_report_has_an_empty_panel(report):
             fig = draw(jobs)
             assert fig is not None, (fault, draw.__name__)
             assert all(_has_data(ax) for ax in _data_panels(fig)), (fault, draw.__name__)
-            figures.png_bytes(fig)
+            _nothing_cut(fig)

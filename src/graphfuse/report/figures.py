@@ -623,7 +623,8 @@ def fig_end_points(logs: dict[str, EstimateLog], title: str = "") -> bytes:
                 ax.plot(q[_thin(len(q)), 0], q[_thin(len(q)), 1], "--", color=c, lw=1.0, label=f"{name} (smoothed)")
             ax.plot(p[-1, 0], p[-1, 1], "o", color=c, ms=7)
             ax.annotate(f"{name} end ({p[-1, 0]:.2f}, {p[-1, 1]:.2f})", (p[-1, 0], p[-1, 1]), fontsize=8,
-                        xytext=(5, 5), textcoords="offset points", color=c)
+                        xytext=(5, 5), textcoords="offset points", color=c, zorder=10,
+                        bbox={"fc": "white", "ec": "none", "alpha": 0.8, "pad": 1})
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_aspect("equal", adjustable="datalim")
