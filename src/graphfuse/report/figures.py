@@ -544,14 +544,23 @@ def draw_bias(jobs: list[JobData], ncols: int = 3):
     return fig
 
 
+def _excursion_start(out: np.ndarray) -> int:
+    """Where the main excursion outside the window starts: the one the estimate ends in, else the longest."""
+    d = np.diff(np.concatenate([[0], out.astype(np.int8), [0]]))
+    starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+    k = len(starts) - 1 if out[-1] else int(np.argmax(ends - starts))
+    return int(starts[k])
+
+
 def _mark_leaving(ax, t: np.ndarray, b: np.ndarray, lo: float, hi: float) -> None:
-    """Where the estimate first leaves the y-window: an arrow at the edge, and its extreme value noted."""
+    """Where the estimate leaves the y-window (its main excursion): an arrow at the edge, and, unless the
+    excursion is brief, when it leaves and the extreme value it reaches."""
     notes, far = [], False
     for side, out, edge, extreme in (("below", b < lo, lo, b.min() if len(b) else 0.0),
                                      ("above", b > hi, hi, b.max() if len(b) else 0.0)):
         if not out.any():
             continue
-        i = int(np.argmax(out))
+        i = _excursion_start(out)
         inside = edge + (0.12 if side == "below" else -0.12) * (hi - lo)
         ax.annotate("", xy=(t[i], edge), xytext=(t[i], inside), zorder=6, annotation_clip=False,
                     arrowprops={"arrowstyle": "-|>", "color": "tab:red", "lw": 1.2})
