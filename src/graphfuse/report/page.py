@@ -1,10 +1,11 @@
 """The study report: results/<study>/report.html, static and self-contained (PNG images embedded as base64).
 
-Plots only what the study saved: each job's log.npz (EstimateLog.load), series.npz (the evaluation's time series
-and the truth at the same stamps) and metrics.json, plus summary.json. Per scenario and fault case:
-trajectories against truth; error against time with a +-3 sigma envelope per estimator; NEES and NIS against time
-with their 95 % chi-square bands; innovations per sensor with +-2 sqrt(S); the gyro-z bias estimate against truth
-with +-2 sigma; dropout windows shaded on every time axis.
+The page, in order: the findings (report/findings.py, from summary.json's "findings"), a table of contents, one
+section per (scenario, case) with its figures (report/figures.py: trajectories as small multiples coloured by
+error, error with +-3 sigma and NEES, innovations and NIS per fused sensor, the gyro-z bias per bias estimator,
+AMCL's particle cloud), one section per recorded bag (report/recordings.py), the full summary table, and the
+plan's notes collapsed. Plots only what the study saved: each job's log.npz and series.npz (thinned for plots)
+and metrics.json, plus summary.json.
 """
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from graphfuse.report.figures import COLORS, _layout, _plt, _png, _thin
+from graphfuse.report.figures import COLORS, _plt, _png, _thin
 
 NS = 1_000_000_000
 
@@ -78,7 +78,7 @@ def fig_recorded_trajectories(jobs: list[_Job], target: list[float] | None, tole
     tolerance circle; the right panel zooms on the target."""
     plt = _plt()
     panels = 2 if target is not None else 1
-    fig, axes = plt.subplots(1, panels, figsize=(6.2 * panels, 5.0), squeeze=False)
+    fig, axes = plt.subplots(1, panels, figsize=(6.2 * panels, 5.0), squeeze=False, layout="constrained")
     ref = next((j.reference_pose() for j in jobs if len(j.reference_pose())), np.zeros((0, 6)))
     for a, ax in enumerate(axes[0]):
         if len(ref):
@@ -113,7 +113,6 @@ def fig_recorded_trajectories(jobs: list[_Job], target: list[float] | None, tole
             ax.set_aspect("equal", adjustable="datalim")
             ax.set_title("trajectories (x-y)")
             ax.legend(fontsize=7)
-    _layout(fig)
     return _png(fig)
 
 
@@ -125,7 +124,7 @@ def fig_recorded_innovations(jobs: list[_Job]) -> str | None:
         return None
     plt = _plt()
     fig, axes = plt.subplots(len(sensors), len(jobs), figsize=(6.0 * len(jobs), 2.4 * len(sensors) + 0.6),
-                             squeeze=False, sharex=True)
+                             squeeze=False, sharex=True, layout="constrained")
     for c, j in enumerate(jobs):
         inn = j.log.innovations
         for r, sensor in enumerate(sensors):
@@ -160,7 +159,6 @@ def fig_recorded_innovations(jobs: list[_Job]) -> str | None:
                 ax.legend(fontsize=7, loc="upper left", markerscale=4)
             if r == len(sensors) - 1:
                 ax.set_xlabel("t (s)")
-    _layout(fig)
     return _png(fig)
 
 
