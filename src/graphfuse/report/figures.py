@@ -239,7 +239,7 @@ def draw_trajectory(jobs: list[JobData], ncols: int = 3):
                 ax.add_collection(lc, autolim=True)
                 fin = ee[np.isfinite(ee)]
                 if fin.size:
-                    title += f"   RMSE {math.sqrt(float(np.mean(fin ** 2))):.2f} m, max {fin.max():.2f} m"
+                    title += f"   x-y RMSE {math.sqrt(float(np.mean(fin ** 2))):.2f} m, max {fin.max():.2f} m"
             elif len(p):
                 ax.plot(p[:, 0], p[:, 1], "-", color="tab:blue", lw=1.2, zorder=3)
             sm = j.log.smoothed
