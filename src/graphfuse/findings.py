@@ -172,9 +172,9 @@ def _consistency_statements(matrices: dict) -> list[dict]:
             text = f"{e} is consistent on nominal data (mean NEES {detail}; honest 3)"
         else:
             bad = [(s, c) for s, c in items if c["verdict"] != "consistent"]
+            lo, hi = chi2_band(3, 1, THRESHOLDS["confidence"])
             text = (f"{e} is " + " / ".join(sorted({c['verdict'] for _, c in bad})) + " on nominal data in "
-                    f"{len(bad)} of {len(items)} scenarios (mean NEES {detail}; 95 % band "
-                    f"{chi2_band(3, 1, THRESHOLDS['confidence'])[0]:.2f}-{chi2_band(3, 1, THRESHOLDS['confidence'])[1]:.2f})")
+                    f"{len(bad)} of {len(items)} scenarios (mean NEES {detail}; 95 % band {lo:.2f}-{hi:.2f})")
         out.append({"kind": "consistency", "estimator": e, "text": text,
                     "numbers": {s: c["nees_mean"] for s, c in items},
                     "verdicts": {s: c["verdict"] for s, c in items},

@@ -112,9 +112,18 @@ def run_job(job: Job) -> dict:
             estimator_output=chatter.getvalue()[-4000:], metrics=m)
         series = _series_arrays(m, truth, opts)
     except Exception as e:        # a failing estimator is a result to report, not a crash of the study
-        record = dataclasses.replace(record, status="failed", error=f"{type(e).__name__}: {' '.join(str(e).split())}",
-                                     traceback=traceback.format_exc(limit=8))
-        series = None
+        record, series = failed(record, e), None
+    return finish_job(job, record, log, series, t_job)
+
+
+def failed(record: JobRecord, e: Exception) -> JobRecord:
+    """The record of a job whose estimator or evaluation raised: the error in one line, and its traceback."""
+    return dataclasses.replace(record, status="failed", error=f"{type(e).__name__}: {' '.join(str(e).split())}",
+                               traceback=traceback.format_exc(limit=8))
+
+
+def finish_job(job: Job, record: JobRecord, log, series: dict | None, t_job: float) -> dict:
+    """Write the job folder and return the short status record the runner collects."""
     record.job_wall_s = time.perf_counter() - t_job
     write_job_folder(Path(job.out_dir), record, log, series)
     return {"label": job.label, "status": record.status, "error": record.error}

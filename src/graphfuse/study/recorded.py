@@ -9,8 +9,6 @@ import dataclasses
 import io
 import json
 import time
-import traceback
-from pathlib import Path
 
 import numpy as np
 
@@ -26,7 +24,7 @@ def run_recorded_job(job: Job) -> dict:
     from graphfuse.io.reference import truth_from_tum, truth_from_topic
     from graphfuse.io.rl_params import RlParams
     from graphfuse.metrics import EndTarget, EvaluationOptions, evaluate
-    from graphfuse.study.job import _check_summary, _diagnostic_counts, write_job_folder
+    from graphfuse.study.job import _check_summary, _diagnostic_counts, failed, finish_job
 
     t_job = time.perf_counter()
     ref = json.loads(job.reference) if job.reference else {}
@@ -64,12 +62,8 @@ def run_recorded_job(job: Job) -> dict:
             estimator_output=chatter.getvalue()[-4000:], metrics=m)
         series = _series(m, truth)
     except Exception as e:        # a failing job is a result to report, not a crash of the study
-        record = dataclasses.replace(record, status="failed", error=f"{type(e).__name__}: {' '.join(str(e).split())}",
-                                     traceback=traceback.format_exc(limit=8))
-        series = None
-    record.job_wall_s = time.perf_counter() - t_job
-    write_job_folder(Path(job.out_dir), record, log, series)
-    return {"label": job.label, "status": record.status, "error": record.error}
+        record, series = failed(record, e), None
+    return finish_job(job, record, log, series, t_job)
 
 
 def _series(m, truth) -> dict:
