@@ -65,3 +65,65 @@ class DeadReckoning:
 
 
 DEAD_RECKONING = DeadReckoning("dead-reckoning")
+
+
+class DeadReckoningStream:
+    """A StreamingEstimator (graphfuse.streaming) for the closed-loop tests: the wheels' forward speed with the
+    yaw integrated from the IMU's gyro z (`yaw_source="imu"`, so a gyro bias makes it drift) or from the wheels'
+    yaw rate; pose in odom from (0, 0, 0). Pushes of anything but the wheel and IMU topics are ignored; ground
+    truth is an error."""
+
+    name = "dead-reckoning-stream"
+
+    def __init__(self, yaw_source: str = "imu"):
+        self.yaw_source = yaw_source
+
+    def start(self, static: Recording) -> None:
+        if any(n.startswith(TRUTH_PREFIX) for n in static.topics):
+            raise AssertionError("the estimator was handed ground truth")
+        self.x = self.y = self.yaw = 0.0
+        self.v = self.w_wheel = self.g = 0.0
+        self.t_wheel = self.t_imu = None
+        self.states = StateRecorder()
+        self.pushed: list[str] = []
+
+    def push(self, name: str, rows) -> None:
+        if name.startswith(TRUTH_PREFIX):
+            raise AssertionError(f"the estimator was pushed ground truth ({name})")
+        self.pushed.append(name)
+        for i in range(len(rows)):
+            t = int(rows.stamp[i])
+            if name == "/imu/data":
+                if self.t_imu is not None and self.yaw_source == "imu":
+                    self.yaw += self.g * (t - self.t_imu) * 1e-9
+                self.t_imu, self.g = t, float(rows["angular_velocity"][i, 2])
+            elif name == "/wheel/odom":
+                if self.t_wheel is not None:
+                    dt = (t - self.t_wheel) * 1e-9
+                    if self.yaw_source == "wheel":
+                        self.yaw += self.w_wheel * dt
+                    self.x += self.v * math.cos(self.yaw) * dt
+                    self.y += self.v * math.sin(self.yaw) * dt
+                self.t_wheel = t
+                self.v, self.w_wheel = float(rows["linear"][i, 0]), float(rows["angular"][i, 2])
+                self.states.add(t, self._pose(), np.eye(6) * 1e-3)
+
+    def _pose(self):
+        return [self.x, self.y, 0.0, 0.0, 0.0, math.atan2(math.sin(self.yaw), math.cos(self.yaw))]
+
+    def belief(self, t_ns: int):
+        from graphfuse.streaming import Belief
+        if self.t_wheel is None:
+            return None
+        return Belief(int(t_ns), "odom", np.array(self._pose()), np.eye(6) * 1e-3)
+
+    def finish(self) -> EstimateLog:
+        diag = DiagnosticRecorder()
+        diag.add(int(self.states.rows[0][0]) if self.states.rows else 0, 0, "dead-reckoning-stream", "started")
+        return EstimateLog(self.name, "odom", "base_link", self.states.build(), InnovationRecorder().build(),
+                           diag.build())
+
+
+def dead_reckoning_stream() -> DeadReckoningStream:
+    """The zero-argument factory `graphfuse simulate --estimator tests._dead_reckoning:dead_reckoning_stream`."""
+    return DeadReckoningStream()

@@ -135,6 +135,16 @@ def outlier_spikes(rec: Recording, topic: str, rate: float, size: float, seed: i
     n = len(t)
     duration = max((t.recv[-1] - t.recv[0]) * 1e-9, 1e-9) if n else 1.0
     p = min(1.0, rate * duration / max(n, 1))
+    rows = add_spikes(t, field, axis, size, p, rng)
+    return _record(out, "outliers", topic=t.name, rate=float(rate), size=float(size), seed=int(seed), field=field,
+                   axis=int(axis), effect={"spikes": int(rows.size)})
+
+
+def add_spikes(t: Topic, field: str, axis: int, size: float, p: float, rng: np.random.Generator) -> np.ndarray:
+    """Each row of `t` gets a spike of +-size on one component of `field` (`axis`, or a random one when -1) with
+    probability p, in place; the rows hit. Per message (the closed-loop simulator calls it on each interval's
+    rows with one generator for the whole run)."""
+    n = len(t)
     hit = rng.random(n) < p
     width = t.data[field].shape[1]
     if axis >= width:
@@ -143,8 +153,7 @@ def outlier_spikes(rec: Recording, topic: str, rate: float, size: float, seed: i
     signs = rng.choice([-1.0, 1.0], n)
     rows = np.flatnonzero(hit)
     t.data[field][rows, cols[rows]] += signs[rows] * size
-    return _record(out, "outliers", topic=t.name, rate=float(rate), size=float(size), seed=int(seed), field=field,
-                   axis=int(axis), effect={"spikes": int(rows.size)})
+    return rows
 
 
 def _odom_to_tf_rows(odom: Topic, idx: np.ndarray, dx=0.0, dy=0.0, dyaw=0.0):

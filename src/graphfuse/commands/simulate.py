@@ -1,4 +1,9 @@
-"""graphfuse simulate SCENARIO -o OUT.mcap: run a scenario and write it as a rosbag2 MCAP bag."""
+"""graphfuse simulate SCENARIO -o OUT.mcap: run a scenario and write it as a rosbag2 MCAP bag.
+
+A route scenario is simulated open loop. A mission scenario ([mission] goals) is driven closed loop
+(graphfuse.sim.closed_loop): on ground truth (the truth-driven run, the upper bound) by default, or with
+`--estimator` on an estimator's belief: `module:attr` names a zero-argument factory of a StreamingEstimator (or
+one), a registry name its streaming form (graphfuse.registry.stream_estimator, when the build has it)."""
 from __future__ import annotations
 
 import sys
@@ -17,7 +22,37 @@ def add_parser(sub) -> None:
     p.add_argument("-o", "--output", required=True, help="output bag (a rosbag2 folder, e.g. out.mcap)")
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     p.add_argument("--force", action="store_true", help="replace an existing output that is not a bag")
+    p.add_argument("--estimator", default="", metavar="NAME|MODULE:ATTR",
+                   help="a mission scenario: steer on this streaming estimator's belief (default: on the truth)")
     p.set_defaults(func=run)
+
+
+def stream_factory(spec: str):
+    """A zero-argument factory of a StreamingEstimator from --estimator: MODULE:ATTR (a factory, a class, or one
+    estimator object), or a registry name when graphfuse.registry has a streaming form of it."""
+    import importlib
+
+    from graphfuse import registry
+    from graphfuse.errors import GraphfuseError
+    if ":" in spec:
+        mod, _, attr = spec.partition(":")
+        try:
+            obj = getattr(importlib.import_module(mod), attr)
+        except (ImportError, AttributeError) as e:
+            raise GraphfuseError(f"--estimator {spec}: cannot be loaded: {e}") from None
+        if all(hasattr(obj, k) for k in ("start", "push", "belief", "finish")) and not isinstance(obj, type):
+            return lambda: obj
+        if not callable(obj):
+            raise GraphfuseError(f"--estimator {spec}: neither a StreamingEstimator nor a factory of one")
+        return obj
+    stream = getattr(registry, "stream_estimator", None)
+    est = registry.get(spec)                       # an unknown name is an error listing the estimators
+    if stream is None:
+        raise GraphfuseError(f"--estimator {spec}: the estimator has no streaming form yet (this build's "
+                             f"graphfuse.registry has no stream_estimator); give MODULE:ATTR of a StreamingEstimator "
+                             f"factory, or leave --estimator out to drive on the truth")
+    config = est.load_config(None)
+    return lambda: stream(spec, config)
 
 
 def run(args) -> int:
@@ -25,11 +60,25 @@ def run(args) -> int:
     scenario = named_toml(args.scenario, "scenario")
     guard_outputs([Path(args.output)], [str(scenario)], args.force)
     sc = load_scenario(scenario)
-    rec = simulate(sc, seed=args.seed)
+    from graphfuse.sim.scenario import has_mission
+    result = None
+    if has_mission(sc):
+        from graphfuse.sim.closed_loop import drive_mission
+        factory = stream_factory(args.estimator) if args.estimator else None
+        rec, result = drive_mission(sc, seed=args.seed, estimator_stream_factory=factory,
+                                    estimator_name=args.estimator)
+    elif args.estimator:
+        from graphfuse.errors import GraphfuseError
+        raise GraphfuseError(f"--estimator: scenario {sc['name']} is a route (simulated open loop); only a [mission] "
+                             f"scenario is driven on an estimator")
+    else:
+        rec = simulate(sc, seed=args.seed)
     bar = Progress(f"writing {args.output}", 1)
     path = write_bag(rec, args.output, progress=bar)
     n = sum(len(t) for t in rec.topics.values())
     bar.close()
     print(f"wrote {path}: scenario {sc['name']}, seed {rec.metadata['seed']}, "
           f"{(rec.end_ns - rec.start_ns) / 1e9:.1f} s, {n} rows in {len(rec.topics)} topics", file=sys.stderr)
+    if result is not None:
+        print(f"mission: {result.summary()}", file=sys.stderr)
     return 0

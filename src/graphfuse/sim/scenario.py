@@ -9,12 +9,19 @@ Optional realism, every part off by default (an old scenario simulates exactly a
 - `[sensors.imu.orientation]`: the IMU reports its orientation in an ENU world, as an AHRS does;
 - `[rover.skid_steer]`: the encoder-derived yaw rate is scaled and noisy while the driver's covariance
   says otherwise.
+
+A scenario gives either a route (`[[route.segment]]`, driven open loop by graphfuse.sim.simulate) or a mission
+(`[mission] goals = [[x, y], ...]`, driven closed loop by graphfuse.sim.closed_loop.drive_mission: a controller
+steers to each goal in turn on an estimator's belief, or on the truth). Goals must lie inside the world's walls and
+leave room for the rover's footprint (a circle of `footprint_radius`) clear of every wall, polygon and pole.
 """
 from __future__ import annotations
 
 import copy
 import math
 from pathlib import Path
+
+import numpy as np
 
 from graphfuse.config import B, ConfigError, F, I, L, S, V, load_toml, validate
 from graphfuse.sim.kidnap import KIDNAP
@@ -57,6 +64,24 @@ SKID_STEER = {
                         help="white noise on the reported yaw rate while the wheels turn, rad/s"),
     "reported_yaw_rate_sigma": F(0.05, min=1e-6, max=10.0,
                                  help="yaw rate sigma the driver writes in twist_covariance, rad/s"),
+}
+
+MISSION = {
+    "goals": L([], help="[[x, y], ...] map-frame goals, visited in order"),
+    "tolerance_m": F(0.25, min=0.01, max=100.0, help="a goal is truly reached within this distance"),
+    "arrival_m": F(0.1, min=0.005, max=100.0,
+                   help="the controller's goal check: it believes it arrived when its believed distance is within "
+                        "this (<= tolerance_m; the rover is still moving when it crosses it, so at tolerance_m a "
+                        "perfect estimator would be scored on the boundary)"),
+    "time_limit_s": F(120.0, min=1.0, max=MAX_ROUTE_S, help="the run ends after this long, s (hold included)"),
+    "initial_hold_s": F(2.0, min=0.0, max=3600.0, help="s stationary before the controller starts"),
+    "control_rate_hz": F(20.0, min=1.0, max=1000.0, help="controller rate; must divide physics.rate"),
+    "max_speed": F(0.8, min=0.01, max=5.0, help="forward speed limit, m/s"),
+    "max_yaw_rate": F(1.0, min=0.01, max=6.0, help="yaw rate limit, rad/s"),
+    "lookahead_m": F(0.6, min=0.05, max=100.0, help="pure pursuit lookahead along the leg to the goal, m"),
+    "max_accel": F(0.5, min=0.01, max=20.0, help="the drive's forward acceleration limit, m/s^2"),
+    "max_angular_accel": F(1.0, min=0.01, max=50.0, help="the drive's yaw acceleration limit, rad/s^2"),
+    "footprint_radius": F(0.3, min=0.01, max=10.0, help="the rover's footprint (a circle) for collisions, m"),
 }
 
 MOUNT = {"mount_xyz": V(3, [0.0, 0.0, 0.0]), "mount_rpy_deg": V(3, [0.0, 0.0, 0.0])}
@@ -125,6 +150,7 @@ SCHEMA = {
               "right": F(1.0, min=0.0, max=10.0)}],
     "physics": {"rate": F(1000.0, min=1000.0, max=100000.0), "gravity": F(9.81, min=0.0, max=30.0)},
     "kidnap": [KIDNAP],
+    "mission": MISSION,
     "faults": L([], help="faults applied after simulation (same parameters as `graphfuse fault`)"),
 }
 
@@ -157,8 +183,14 @@ def _check_consistency(sc: dict, where: str) -> None:
             if abs(ratio - round(ratio)) > 1e-9:
                 raise ConfigError(f"{where}: sensors.{name}.{key}: expected a rate that divides physics.rate "
                                   f"({phys:g} Hz), found {rate:g}")
-    if not sc["route"]["segment"]:
-        raise ConfigError(f"{where}: route.segment: expected at least one [[route.segment]], found none")
+    mission = has_mission(sc)
+    if mission:
+        _check_mission(sc, where)
+    elif sc["mission"] != mission_defaults():
+        raise ConfigError(f"{where}: mission.goals: expected at least one [x, y] goal in a [mission], found none")
+    elif not sc["route"]["segment"]:
+        raise ConfigError(f"{where}: route.segment: expected at least one [[route.segment]] (or a [mission] with "
+                          f"goals), found none")
     for i, seg in enumerate(sc["route"]["segment"]):
         k = seg["kind"]
         w = f"{where}: route.segment[{i}]"
@@ -210,3 +242,60 @@ def _check_consistency(sc: dict, where: str) -> None:
     if any(abs(a) > 1e-9 for a in laser["mount_rpy_deg"][:2]):
         raise ConfigError(f"{where}: sensors.laser.mount_rpy_deg: expected roll = pitch = 0 (a tilted 2D laser "
                           f"is not modelled), found {laser['mount_rpy_deg']}")
+
+
+def mission_defaults() -> dict:
+    return {k: f.default for k, f in MISSION.items()}
+
+
+def has_mission(sc: dict) -> bool:
+    """The scenario is a mission (driven closed loop) rather than a route."""
+    return bool(sc.get("mission", {}).get("goals"))
+
+
+def _check_mission(sc: dict, where: str) -> None:
+    from graphfuse.sim.world import World
+
+    m, w = sc["mission"], f"{where}: mission"
+    if sc["route"]["segment"]:
+        raise ConfigError(f"{w}: expected a mission instead of a route, found both [mission] goals and "
+                          f"{len(sc['route']['segment'])} [[route.segment]]")
+    if m["arrival_m"] > m["tolerance_m"]:
+        raise ConfigError(f"{w}.arrival_m: expected <= tolerance_m ({m['tolerance_m']:g}), found {m['arrival_m']:g}")
+    ratio = sc["physics"]["rate"] / m["control_rate_hz"]
+    if abs(ratio - round(ratio)) > 1e-9:
+        raise ConfigError(f"{w}.control_rate_hz: expected a rate that divides physics.rate "
+                          f"({sc['physics']['rate']:g} Hz), found {m['control_rate_hz']:g}")
+    if sc["world"]["ground"]["ramp"]:
+        raise ConfigError(f"{where}: world.ground.ramp: a mission on ramps is not modelled (the closed-loop "
+                          f"simulator is planar); found {len(sc['world']['ground']['ramp'])} ramps")
+    if sc["kidnap"]:
+        raise ConfigError(f"{where}: kidnap: expected no [[kidnap]] in a mission (not modelled in closed loop), "
+                          f"found {len(sc['kidnap'])}")
+    world = World(sc["world"]["walls"], sc["world"]["polygons"], sc["world"]["landmarks"],
+                  sc["world"]["landmark_radius"])
+    segs = world.segments
+    if len(segs):
+        lo = np.minimum(segs[:, :2], segs[:, 2:]).min(axis=0)
+        hi = np.maximum(segs[:, :2], segs[:, 2:]).max(axis=0)
+    r = m["footprint_radius"]
+    places = [(f"{w}.goals[{i}]", g) for i, g in enumerate(m["goals"])]
+    for key, g in places:
+        if not (isinstance(g, list) and len(g) == 2 and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and abs(v) <= WORLD_M
+                for v in g)):
+            raise ConfigError(f"{key}: expected [x, y], finite and within +-{WORLD_M:g} m, found {g!r}")
+        if len(segs) and not (lo[0] <= g[0] <= hi[0] and lo[1] <= g[1] <= hi[1]):
+            raise ConfigError(f"{key}: expected a goal inside the world's bounds x {lo[0]:g}..{hi[0]:g}, "
+                              f"y {lo[1]:g}..{hi[1]:g} m, found {g!r}")
+    x0, y0, _ = sc["rover"]["initial_pose"]
+    for key, g in places + [(f"{where}: rover.initial_pose", [x0, y0])]:
+        pt = np.asarray(g, float)[None, :]
+        d, near = world.nearest(pt)
+        if world.inside_solid(pt)[0]:
+            raise ConfigError(f"{key}: expected a free place for the rover, found {g!r} inside an obstacle "
+                              f"(a polygon or pole of the world)")
+        if d[0] <= r:
+            raise ConfigError(f"{key}: expected a place the rover's footprint (radius {r:g} m, "
+                              f"mission.footprint_radius) fits, found {g!r}: {d[0]:.3g} m from the obstacle at "
+                              f"[{near[0, 0]:.3g}, {near[0, 1]:.3g}] (inside a wall)")

@@ -115,6 +115,11 @@ class Truth:
 
 def simulate(sc: dict, seed: int | None = None) -> Recording:
     """Run a validated scenario (see load_scenario) and return its Recording (inputs and truth)."""
+    from graphfuse.sim.scenario import has_mission
+    if has_mission(sc):
+        from graphfuse.errors import GraphfuseError
+        raise GraphfuseError(f"scenario {sc['name']}: has a [mission], not a route: drive it closed loop "
+                             f"(graphfuse.sim.closed_loop.drive_mission, or `graphfuse simulate` on it)")
     seed = sc["seed"] if seed is None else int(seed)
     # One noise stream per source. spawn(n) gives the same first children for any n, so a new stream is a
     # new child at the end; it is turned into a Generator (and drawn from) only when its feature is on.
@@ -148,10 +153,10 @@ def simulate(sc: dict, seed: int | None = None) -> Recording:
 def _scenario_record(sc: dict) -> dict:
     """The scenario as stored in the bag metadata. Optional tables still at their defaults (features off)
     are left out, so a scenario written before they existed gives the same bag, byte for byte."""
-    from graphfuse.sim.scenario import IMU_ORIENTATION, SKID_STEER
+    from graphfuse.sim.scenario import IMU_ORIENTATION, SKID_STEER, mission_defaults
 
     out = copy.deepcopy({k: v for k, v in sc.items() if not k.startswith("_")})
-    defaults = {("world", "ground"): {"ramp": []},
+    defaults = {("world", "ground"): {"ramp": []}, ("mission",): mission_defaults(),
                 ("rover", "skid_steer"): {k: f.default for k, f in SKID_STEER.items()},
                 ("sensors", "imu", "orientation"): {k: f.default for k, f in IMU_ORIENTATION.items()}}
     for path, default in defaults.items():

@@ -15,10 +15,45 @@ class World:
         self.e = seg[:, 2:] - seg[:, :2]
         self.landmarks = np.array(landmarks, float).reshape(-1, 2)
         self.radius = float(landmark_radius)
+        self.polygons = [np.asarray(poly, float).reshape(-1, 2) for poly in polygons]
 
     @property
     def segments(self) -> np.ndarray:
         return np.hstack([self.p, self.p + self.e])
+
+    def nearest(self, points) -> tuple[np.ndarray, np.ndarray]:
+        """For points (N, 2): the distance to the nearest obstacle surface (wall, polygon edge or pole; inf
+        in an empty world) and the nearest point on it (N, 2)."""
+        q = np.asarray(points, float).reshape(-1, 2)
+        best = np.full(len(q), np.inf)
+        where = np.full((len(q), 2), np.nan)
+        for (px, py), (ex, ey) in zip(self.p.tolist(), self.e.tolist()):
+            ee = ex * ex + ey * ey
+            u = np.clip(((q[:, 0] - px) * ex + (q[:, 1] - py) * ey) / ee, 0.0, 1.0) if ee > 0 else np.zeros(len(q))
+            c = np.stack([px + u * ex, py + u * ey], axis=1)
+            d = np.hypot(q[:, 0] - c[:, 0], q[:, 1] - c[:, 1])
+            closer = d < best
+            best[closer], where[closer] = d[closer], c[closer]
+        for cx, cy in self.landmarks.tolist():
+            m = np.hypot(q[:, 0] - cx, q[:, 1] - cy)
+            d = m - self.radius
+            closer = d < best
+            safe = np.where(m > 0, m, 1.0)
+            c = np.stack([cx + (q[:, 0] - cx) / safe * self.radius, cy + (q[:, 1] - cy) / safe * self.radius], 1)
+            best[closer], where[closer] = d[closer], c[closer]
+        return best, where
+
+    def inside_solid(self, points) -> np.ndarray:
+        """Per point (N, 2): inside a polygon (a solid obstacle) or a pole."""
+        from matplotlib.path import Path as MplPath
+
+        q = np.asarray(points, float).reshape(-1, 2)
+        out = np.zeros(len(q), bool)
+        for poly in self.polygons:
+            out |= MplPath(poly).contains_points(q)
+        for cx, cy in self.landmarks.tolist():
+            out |= np.hypot(q[:, 0] - cx, q[:, 1] - cy) <= self.radius
+        return out
 
     def raycast(self, origin, angles: np.ndarray) -> np.ndarray:
         """Distance from `origin` (x, y) along world-frame `angles` (B,) to the first wall or pole; inf if none."""
