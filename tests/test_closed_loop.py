@@ -178,3 +178,18 @@ def test_cli_drives_a_mission_truth_driven_and_on_a_streaming_estimator(tmp_path
     assert "/odometry/filtered" in read_bag(tmp_path / "dr").topics
     assert main(["simulate", "straight_turn_straight", "-o", str(tmp_path / "x"), "--estimator", "ekf"]) != 0
     assert "only a [mission] scenario" in capsys.readouterr().err
+
+
+def test_quiet_sensors_measure_the_closed_loop_truth():
+    """Noise and biases off: the wheel odometry ends where the truth does (the initial pose is the origin), the gyro
+    integrates to the true heading, and the accelerometer at rest reads gravity."""
+    quiet = {"sensors": {"wheel": {"distance_noise": 0.0},
+                         "imu": {"gyro_noise_density": 0.0, "accel_noise_density": 0.0, "gyro_bias": [0.0, 0.0, 0.0],
+                                 "gyro_bias_random_walk": 0.0, "accel_bias": [0.0, 0.0, 0.0]}}}
+    rec, _ = drive_mission(load_scenario(scenario_path("loop_mission"), quiet))
+    wheel, truth, imu = rec["/wheel/odom"], rec["/ground_truth/odom"], rec["/imu/data"]
+    assert np.allclose(wheel["position"][-1, :2], truth["position"][-1, :2], atol=2e-3)
+    yaw = float(np.sum(imu["angular_velocity"][:-1, 2] * np.diff(imu.t)))
+    true_yaw = float(quat_to_rpy(truth["orientation"][-1])[2])
+    assert math.remainder(yaw - true_yaw, 2 * math.pi) == pytest.approx(0.0, abs=0.01)
+    assert np.allclose(imu["linear_acceleration"][0], [0.0, 0.0, 9.81])

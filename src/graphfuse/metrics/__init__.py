@@ -18,6 +18,8 @@ Modules, by role (everything is re-exported here: `from graphfuse.metrics import
 - trajectory: SE(2) alignment, ATE, RPE, heading, smoothness  - consistency: chi-square bands, NEES, coverage
 - innovations: NIS, innovation bias and whiteness        - dynamics: turn lag, dropout recovery, bias error, age
 - endpoint: the end-point error against a target (a peer's regression criterion; no truth needed)
+- navigation: NavigationResult of a closed-loop mission (goals reached by belief and truly, collisions, ratios
+  to the truth-driven run)
 - evaluation: TrajectoryMetrics / evaluate_states, Metrics / evaluate (the records' annotations resolve there)
 """
 from __future__ import annotations
@@ -38,6 +40,7 @@ from graphfuse.metrics.dynamics import (bias_error, BiasError, dropout_recovery,
                                         TurnLag, yaw_rate, _age_summary as _age_summary,
                                         _rate_from_yaw as _rate_from_yaw)
 from graphfuse.metrics.endpoint import end_point, EndPoint, EndTarget
+from graphfuse.metrics.navigation import GoalOutcome, NavigationResult, navigation_result
 from graphfuse.metrics.evaluation import evaluate, evaluate_states, Metrics, TrajectoryMetrics, XY_YAW
 
 __all__ = [
@@ -49,4 +52,5 @@ __all__ = [
     "NisStats", "bias_error", "BiasError", "dropout_recovery", "DropoutRecovery", "Recovery", "recovery_time",
     "transform_age", "TransformAge", "turn_lag", "turn_lag_signals", "TurnLag", "yaw_rate", "evaluate",
     "evaluate_states", "Metrics", "TrajectoryMetrics", "XY_YAW", "end_point", "EndPoint", "EndTarget",
+    "GoalOutcome", "NavigationResult", "navigation_result",
 ]
