@@ -54,12 +54,13 @@ class NavigationResult(_Record):
     path_ratio: float | None = None
 
     def with_reference(self, reference: "NavigationResult") -> "NavigationResult":
-        """This result with the truth-driven run's time and path length and the ratios to them (None when the
-        reference did not complete its mission: no upper bound to compare with)."""
+        """This result with the truth-driven run's time and path length and the ratios to them (None when either
+        run did not complete its mission: no upper bound, or nothing, to compare)."""
         if not reference.completed:
             return replace(self, reference_time_s=None, reference_path_length_m=None, time_ratio=None,
                            path_ratio=None)
-        ratio = lambda a, b: (a / b) if (math.isfinite(a) and b > 0) else None  # noqa: E731
+        # A run that did not finish its mission (time limit, collision) has no time or path to compare: None.
+        ratio = lambda a, b: (a / b) if (self.completed and math.isfinite(a) and b > 0) else None  # noqa: E731
         return replace(self, reference_time_s=reference.time_s, reference_path_length_m=reference.path_length_m,
                        time_ratio=ratio(self.time_s, reference.time_s),
                        path_ratio=ratio(self.path_length_m, reference.path_length_m))
