@@ -62,8 +62,7 @@ class _Ekf:
             setattr(cfg, key, v)
         return cfg
 
-    def run(self, inputs: Recording, config: EkfConfig | None = None) -> EstimateLog:
-        """Replay `inputs` through the filter (pure: same inputs and config, same log)."""
+    def _filter(self, inputs: Recording, config: EkfConfig | None) -> RosFilter:
         if config is None:
             config = self.load_config(None)
         if config.gyro_bias != self.gyro_bias:
@@ -71,10 +70,20 @@ class _Ekf:
         found, missing = "", []
         if config.discover:
             config, found, missing = discover_inputs(config, inputs, self.name)
-        log = RosFilter(config, self.name, missing).run(inputs)
-        if found:
-            log.meta.setdefault("notes", []).insert(0, found)
-        return log
+        return RosFilter(config, self.name, missing, [found] if found else [])
+
+    def run(self, inputs: Recording, config: EkfConfig | None = None) -> EstimateLog:
+        """Replay `inputs` through the filter (pure: same inputs and config, same log): the streaming loop
+        over the whole recording (RosFilter.run)."""
+        return self._filter(inputs, config).run(inputs)
+
+    def stream(self, static: Recording, config: EkfConfig | None = None) -> RosFilter:
+        """A started streaming filter (graphfuse.streaming): push messages, ask belief(t), finish(). Without a
+        config file the default sensors are matched against `static`'s topics (declare the streamed topics there,
+        empty or with their first message, for the frames); the static TF tree comes from its /tf_static."""
+        f = self._filter(static, config)
+        f.start(static)
+        return f
 
 
 EKF = _Ekf("ekf", gyro_bias=False)
