@@ -162,3 +162,26 @@ def test_truth_and_static_topics_are_never_accepted(simulated):
         bare.push(truth[0], rec[truth[0]].select(np.array([0])))
     with pytest.raises(GraphfuseError, match="static"):
         bare.push("/tf_static", rec["/tf_static"])
+
+
+@pytest.mark.parametrize("case", ["clean", "dropout", "bad-input"])
+def test_amcl_streaming_is_the_batch_run(simulated, case):
+    rec = CASES[case](simulated)
+    cfg = registry.get("amcl").load_config(None)
+    batch = registry.run_estimator("amcl", rec, cfg)
+    log, beliefs = streamed("amcl", rec, cfg)
+    assert_same_log(batch, log)
+    got = [b for _, b in beliefs if b is not None]
+    assert got and all(b.frame == batch.frame == "map" for b in got)
+    # the belief is map -> odom of the last update composed with the newest odometry: near the logged track
+    last = got[-1]
+    assert np.hypot(*(last.pose[:2] - batch.states.pose[-1, :2])) < 0.5
+
+
+def test_amcl_belief_is_none_before_the_first_scan(simulated):
+    rec = simulated("straight_turn_straight")
+    est = registry.stream_estimator("amcl", rec, registry.get("amcl").load_config(None))
+    inputs = rec.split_truth()[0]
+    odom = inputs["/wheel/odom"]
+    est.push("/wheel/odom", odom.select(np.arange(3)))
+    assert est.belief(int(odom.recv[2])) is None

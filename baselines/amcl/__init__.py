@@ -72,16 +72,26 @@ class _Amcl:
         return cfg
 
     def run(self, inputs: Recording, config: AmclConfig | None = None) -> EstimateLog:
-        """Replay `inputs` through the particle filter (pure: same inputs and config, same log)."""
+        """Replay `inputs` through the particle filter (pure: same inputs and config, same log): the streaming
+        loop over the whole recording (AmclNode.run)."""
         if config is None:
             config = self.load_config(None)
         found = ""
         if config.discover:
             config, found = discover_inputs(config, inputs, self.name)
-        log = AmclNode(config, self.name).run(inputs)
-        if found:
-            log.meta.setdefault("notes", []).insert(0, found)
-        return log
+        return AmclNode(config, self.name, [found] if found else []).run(inputs)
+
+    def stream(self, static: Recording, config: AmclConfig | None = None) -> AmclNode:
+        """A started streaming filter (graphfuse.streaming), belief in the map frame. Without a parameter file the
+        odometry and laser topics are found among `static`'s topics (declare them there)."""
+        if config is None:
+            config = self.load_config(None)
+        found = ""
+        if config.discover:
+            config, found = discover_inputs(config, static, self.name)
+        node = AmclNode(config, self.name, [found] if found else [])
+        node.start(static)
+        return node
 
 
 AMCL = _Amcl()

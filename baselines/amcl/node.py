@@ -13,6 +13,15 @@
 - One EstimateLog state per scan: pose = T_map_odom (from the last update) o T_odom_base(scan stamp), as
   nav2's map -> odom transform makes it; pose_cov = the x, y, yaw covariance (with cross terms) of the
   heaviest particle cluster at the last update; z, roll, pitch get variance 1e6 (not estimated).
+
+Streaming (graphfuse.streaming; the batch `run` is that loop with every topic pushed whole, same log bitwise):
+scans queue until the odometry brackets their stamp and is final there (up to its last message but one: the
+spike test looks one message ahead; at finish every scan left), then are taken in stamp order. The odometry is
+prepared again over everything received at each belief (sort, checks, unwrap: the earlier messages' values do
+not change as messages are added, as long as odometry stamps increase in receive order; a message stamped
+before one already received would be sorted in by a batch run but comes too late for a streaming one).
+belief(t) is in the map frame: T_map_odom (odom -> map, held from the last filter update, as nav2's map -> odom
+transform) composed with the newest odometry pose received, with the last update's covariance.
 """
 from __future__ import annotations
 
@@ -25,7 +34,6 @@ import numpy as np
 from baselines.amcl import filter as pf
 from baselines.amcl.map import OccupancyMap
 from baselines.amcl.params import AmclParams
-from graphfuse import progress
 from graphfuse.errors import GraphfuseError
 from graphfuse.estimate_log import (
     ERROR,
@@ -40,6 +48,7 @@ from graphfuse.io.messages import ODOM, POSE_COV, SCAN
 from graphfuse.limits import PHYSICAL
 from graphfuse.reasons import BAD_QUATERNION, NONFINITE
 from graphfuse.recording import Recording, Topic
+from graphfuse.streaming import STATIC_TOPICS, Belief, check_push, push_recording
 from graphfuse.topics import resolve_topic
 from graphfuse.transforms import TfTree, matrix_to_rpy, quat_to_rpy
 
@@ -92,7 +101,8 @@ def _xyyaw(T: np.ndarray) -> np.ndarray:
 
 
 class AmclNode:
-    def __init__(self, config: AmclConfig, name: str = "amcl"):
+    def __init__(self, config: AmclConfig, name: str = "amcl", notes=()):
+        self.notes = list(notes)           # the log's meta["notes"], e.g. which topics discovery took
         self.cfg = config
         self.p = config.params
         self.name = name
@@ -108,7 +118,7 @@ class AmclNode:
                                  f"was configured; give one with --set map=<map.yaml> (or scenario=<file.toml>)")
         return OccupancyMap.from_topic(inputs[topic])
 
-    def _tree(self, inputs: Recording) -> TfTree:
+    def _tree_of(self, inputs: Recording) -> TfTree:
         tree = inputs.static_tf()
         for parent, child, T in self.cfg.static_tf:
             tree.add(parent, child, T)
@@ -223,49 +233,158 @@ class AmclNode:
         return bool(np.isfinite(est).all() and np.isfinite(pose_cov).all() and np.isfinite(logw).any()
                     and not np.isnan(logw).any() and np.hypot(est[0], est[1]) <= PHYSICAL.max_position)
 
-    def run(self, inputs: Recording) -> EstimateLog:
+    def start(self, static: Recording) -> None:
+        """Before the first message: the map (configured, else the static /map), the TF tree, the seeded random
+        generator. The particles are drawn at the first scan the filter takes (as the batch run draws them before
+        its loop: the same random sequence)."""
         p = self.p
-        rng = np.random.default_rng(p.random_seed)
-        for w in p.warnings:
-            self.diag.add(inputs.start_ns, WARN, "config", w)
-        omap = self._map(inputs)
-        free_idx = omap.free_cells()
-        tree = self._tree(inputs)
-        scan_name = _topic_name(p.scan_topic)
-        if scan_name not in inputs or inputs[scan_name].msgtype != SCAN:
-            raise GraphfuseError(f"{self.name}: scan_topic: the bag has no {scan_name} (sensor_msgs/LaserScan)")
-        scans: Topic = inputs[scan_name]
-        ot, opos, oyaw = self._odometry(inputs, tree)
-        laser_frames = {}
-        for f in np.unique(scans.frame_id):
-            T = tree.lookup(p.base_frame_id, str(f))
-            laser_frames[str(f)] = (T[0, 3], T[1, 3], float(matrix_to_rpy(T[:3, :3])[2]))
-        X, why = self._initial(inputs, omap, free_idx, rng)
-        logw = np.full(X.shape[0], -math.log(X.shape[0]))
-        self.diag.add(inputs.start_ns, OK, "init", f"{why}; {X.shape[0]} particles; map {omap.shape[1]} x "
-                      f"{omap.shape[0]} at {omap.resolution} m from {omap.source}")
-        fields_by_range: dict[tuple, object] = {}
+        self._rng = np.random.default_rng(p.random_seed)
+        self._omap = self._map(static)
+        self._free_idx = self._omap.free_cells()
+        self._tree = self._tree_of(static)
+        firsts = [int(t.recv.min()) for n, t in static.topics.items() if n in STATIC_TOPICS and len(t)]
+        self._first_recv = min(firsts) if firsts else None
+        self._scan_name = _topic_name(p.scan_topic)
+        self._chunks: dict[str, list[Topic]] = {}
+        self._last_recv: dict[str, int] = {}
+        self._pending: list[tuple[int, int, int, int]] = []     # (stamp, chunk, seq, row) of scans not yet taken
+        self._n_scan_chunks, self._seq, self._n_scan_rows, self._scan_offsets = 0, 0, 0, []
+        self._final = False
+        self._processed_ns = None
+        self._asked = None
+        self._X = None
+        self._init_line = None
+        self._laser_frames: dict[str, tuple] = {}
+        self._fields_by_range: dict[tuple, object] = {}
+        self._states = StateRecorder()
+        self._series = {k: [] for k in ("updated", "resampled", "n_particles", "ess", "p_random", "n_random",
+                                        "log_w_slow", "log_w_fast", "n_beams")}
+        self._map_to_odom, self._clouds = [], {"t": [], "n": [], "poses": []}
+        self._pose_cov = np.full((6, 6), 0.0)
+        self._T_map_odom = None
+        self._u_prev = None
+        self._resample_count = 0
+        self._log_w_slow = self._log_w_fast = None
+        self._last_snapshot = None
+        self._skipped = 0
+        self._n_bad, self._good = 0, None
+        self._odom = None
+        self._started = True
 
-        states = StateRecorder()
-        series = {k: [] for k in ("updated", "resampled", "n_particles", "ess", "p_random", "n_random",
-                                  "log_w_slow", "log_w_fast", "n_beams")}
-        map_to_odom, clouds = [], {"t": [], "n": [], "poses": []}
-        pose_cov = np.full((6, 6), 0.0)
-        T_map_odom = None
-        u_prev = None
-        resample_count = 0
-        log_w_slow = log_w_fast = None
-        last_snapshot = None
-        skipped = 0
-        n_bad, good = 0, None
-        order = np.argsort(scans.stamp, kind="stable")
-        for n_done, i in enumerate(order.tolist()):
-            if n_done % 50 == 0:
-                progress.tick(n_done, len(order))
-            ts = int(scans.stamp[i])
-            if ts < ot[0] or ts > ot[-1]:
-                skipped += 1
+    def push(self, name: str, rows: Topic) -> None:
+        """The next message(s) of a topic: scans queue until the odometry brackets their stamp; the odometry and
+        /initialpose are kept; other topics only move the start time. The push contract: graphfuse.streaming."""
+        check_push(self.name, name, rows, self._last_recv.get(name), self._processed_ns)
+        if len(rows):
+            r0 = int(rows.recv.min())
+            self._first_recv = r0 if self._first_recv is None else min(self._first_recv, r0)
+            self._last_recv[name] = int(rows.recv.max())
+        if name == self._scan_name:
+            self._chunks.setdefault(name, [])
+            if rows.msgtype != SCAN:
+                self._scan_type = rows.msgtype
+            k = self._n_scan_chunks
+            self._n_scan_chunks += 1
+            self._scan_offsets.append(self._n_scan_rows)
+            self._n_scan_rows += len(rows)
+            self._chunks[name].append(rows)
+            for i in np.argsort(rows.stamp, kind="stable").tolist():      # a chunk in stamp order
+                self._pending.append((int(rows.stamp[i]), k, self._seq, i))
+                self._seq += 1
+        elif name in (self.p.odom_topic, "/initialpose"):
+            self._chunks.setdefault(name, []).append(rows)
+
+    def _topic(self, name: str) -> Topic | None:
+        chunks = self._chunks.get(name)
+        if not chunks:
+            return None
+        if len(chunks) > 1:
+            c0 = chunks[0]
+            chunks[:] = [Topic(c0.name, c0.msgtype, np.concatenate([c.stamp for c in chunks]),
+                               np.concatenate([c.recv for c in chunks]), np.concatenate([c.frame_id for c in chunks]),
+                               {k: np.concatenate([c.data[k] for c in chunks]) for k in c0.data})]
+        return chunks[0]
+
+    def _received(self) -> Recording:
+        return Recording({n: t for n in self._chunks if (t := self._topic(n)) is not None})
+
+    def _take(self, final: bool) -> None:
+        """Run the filter on every queued scan whose odometry is final: stamps up to the odometry's last but one
+        (its last can still turn out to be a spike), all of them at finish. The odometry is prepared again over
+        everything received (its checks look at neighbours; the values of earlier messages do not change)."""
+        name = self.p.odom_topic
+        odom = self._topic(name)
+        if odom is None or len(odom) < 2:
+            if final:
+                self._odometry(self._received(), self._tree)        # the batch run's error, naming the topic
+            return
+        if self._scan_name in self._chunks and getattr(self, "_scan_type", SCAN) != SCAN:
+            raise GraphfuseError(f"{self.name}: scan_topic: the bag has no {self._scan_name} (sensor_msgs/LaserScan)")
+        keep, self.diag = self.diag, DiagnosticRecorder()
+        try:
+            ot, opos, oyaw = self._odometry(self._received(), self._tree)
+        finally:
+            self._odom_diag, self.diag = self.diag, keep
+        self._odom = (ot, opos, oyaw)
+        bound = ot[-1] if final else ot[-2]
+        self._pending.sort()
+        rest = []
+        scans_by_chunk = None
+        for ts, k, seq, i in self._pending:
+            if ts > bound:
+                rest.append((ts, k, seq, i))
                 continue
+            if ts < ot[0]:
+                self._skipped += 1
+                continue
+            if self._X is None and not self._initialise():
+                rest.append((ts, k, seq, i))
+                continue
+            if scans_by_chunk is None:
+                scans_by_chunk = self._scan_chunks()
+            sc, row = scans_by_chunk(k, i)
+            self._scan(sc, row, ts, ot, opos, oyaw)
+        if final:
+            self._skipped += len(rest)
+            rest = []
+        self._pending = rest
+
+    def _scan_chunks(self):
+        scans = self._topic(self._scan_name)
+        return lambda k, i: (scans, self._scan_offsets[k] + i)
+
+    def _initialise(self) -> bool:
+        """Draw the particles (the initial pose as the batch run takes it); False while /initialpose is needed and
+        has not come."""
+        rec = self._received()
+        try:
+            X, why = self._initial(rec, self._omap, self._free_idx, self._rng)
+        except GraphfuseError:
+            if self._final:
+                raise
+            return False
+        self._X = X
+        self._logw = np.full(X.shape[0], -math.log(X.shape[0]))
+        omap = self._omap
+        self._init_line = f"{why}; {X.shape[0]} particles; map {omap.shape[1]} x {omap.shape[0]} at " \
+                          f"{omap.resolution} m from {omap.source}"
+        return True
+
+    def _scan(self, scans: Topic, i: int, ts: int, ot, opos, oyaw) -> None:
+        """One scan, nav2's laserReceived: the motion and laser updates when the odometry moved enough, a resample
+        every resample_interval-th update; then the logged state T_map_odom o T_odom_base(scan stamp)."""
+        p, omap, free_idx, rng = self.p, self._omap, self._free_idx, self._rng
+        scan_name, fields_by_range = self._scan_name, self._fields_by_range
+        f = str(scans.frame_id[i])
+        if f not in self._laser_frames:
+            T = self._tree.lookup(p.base_frame_id, f)
+            self._laser_frames[f] = (T[0, 3], T[1, 3], float(matrix_to_rpy(T[:3, :3])[2]))
+        laser_frames = self._laser_frames
+        X, logw, pose_cov, T_map_odom, u_prev = self._X, self._logw, self._pose_cov, self._T_map_odom, self._u_prev
+        resample_count, log_w_slow, log_w_fast = self._resample_count, self._log_w_slow, self._log_w_fast
+        last_snapshot, n_bad, good = self._last_snapshot, self._n_bad, self._good
+        states, series, map_to_odom, clouds = self._states, self._series, self._map_to_odom, self._clouds
+        for _ in (0,):
             u_now = np.array([np.interp(ts, ot, opos[:, 0]), np.interp(ts, ot, opos[:, 1]), np.interp(ts, ot, oyaw)])
             first = u_prev is None
             if first:
@@ -361,8 +480,50 @@ class AmclNode:
             row["log_w_fast"] = float("nan") if log_w_fast is None else log_w_fast
             for k in series:
                 series[k].append(row[k])
+        self._X, self._logw, self._pose_cov, self._T_map_odom, self._u_prev = X, logw, pose_cov, T_map_odom, u_prev
+        self._resample_count, self._log_w_slow, self._log_w_fast = resample_count, log_w_slow, log_w_fast
+        self._last_snapshot, self._n_bad, self._good = last_snapshot, n_bad, good
+
+    def belief(self, t_ns: int) -> Belief | None:
+        """The pose in the map frame at t, as nav2 gives it: T_map_odom from the last filter update composed
+        with the newest odometry pose received (odom -> base_link at its stamp, which Belief.t_ns is), with the
+        last update's covariance (x, y, yaw of the heaviest cluster; z, roll, pitch 1e6). None before the first
+        scan was taken. Scans are taken once the odometry brackets their stamp (see `_take`)."""
+        t_ns = int(t_ns)
+        if self._asked is not None and t_ns < self._asked:
+            raise GraphfuseError(f"{self.name}: belief({t_ns}) is before the belief already given at {self._asked}")
+        self._asked = t_ns
+        self._final = False
+        self._processed_ns = t_ns
+        self._take(final=False)
+        if self._T_map_odom is None or not self._states.rows:
+            return None
+        ot, opos, oyaw = self._odom
+        est = _xyyaw(self._T_map_odom @ _se2(opos[-1, 0], opos[-1, 1], oyaw[-1]))
+        return Belief(int(ot[-1]), self.p.global_frame_id, np.array([est[0], est[1], 0.0, 0.0, 0.0, est[2]]),
+                      self._pose_cov.copy())
+
+    def finish(self) -> EstimateLog:
+        """Every scan left, then the EstimateLog: the batch run's for the same messages."""
+        p = self.p
+        self._final = True
+        if self._scan_name not in self._chunks:
+            raise GraphfuseError(f"{self.name}: scan_topic: the bag has no {self._scan_name} (sensor_msgs/LaserScan)")
+        self._take(final=True)
+        if self._X is None:
+            self._initialise()          # raises the batch run's "no initial pose" when there is none
+        t_start = self._first_recv if self._first_recv is not None else 0
+        loop_rows = self.diag.rows
+        self.diag = DiagnosticRecorder()
+        for w in p.warnings:
+            self.diag.add(t_start, WARN, "config", w)
+        self.diag.rows.extend(self._odom_diag.rows)
+        self.diag.add(t_start, OK, "init", self._init_line)
+        self.diag.rows.extend(loop_rows)
+        skipped, scan_name, omap = self._skipped, self._scan_name, self._omap
+        series, map_to_odom, clouds, states = self._series, self._map_to_odom, self._clouds, self._states
         if skipped:
-            self.diag.add(inputs.start_ns, WARN, scan_name, f"{skipped} scans outside the odometry's time span "
+            self.diag.add(t_start, WARN, scan_name, f"{skipped} scans outside the odometry's time span "
                                                            f"skipped")
         meta = {"map": {"source": omap.source, "resolution": omap.resolution, "width": int(omap.shape[1]),
                         "height": int(omap.shape[0]), "origin": list(omap.origin)},
@@ -372,5 +533,11 @@ class AmclNode:
                 "map_to_odom": map_to_odom, "particle_cloud": clouds,
                 "frames": {"global": p.global_frame_id, "odom": p.odom_frame_id, "base": p.base_frame_id},
                 "bag_topics": BAG_TOPICS_HOOK}
+        if self.notes:
+            meta["notes"] = list(self.notes)
         return EstimateLog(self.name, p.global_frame_id, p.base_frame_id, states.build(),
                            InnovationRecorder().build(), self.diag.build(), None, meta)
+
+    def run(self, inputs: Recording) -> EstimateLog:
+        """The batch run: the streaming loop over a whole recording (graphfuse.streaming.push_recording)."""
+        return push_recording(self, inputs)
