@@ -193,3 +193,38 @@ def test_quiet_sensors_measure_the_closed_loop_truth():
     true_yaw = float(quat_to_rpy(truth["orientation"][-1])[2])
     assert math.remainder(yaw - true_yaw, 2 * math.pi) == pytest.approx(0.0, abs=0.01)
     assert np.allclose(imu["linear_acceleration"][0], [0.0, 0.0, 9.81])
+
+
+def registry_factory(name: str):
+    from graphfuse.registry import get
+    from graphfuse.sim.closed_loop import RegistryStream
+    config = get(name).load_config(None)
+    return lambda: RegistryStream(name, config)
+
+
+def test_the_plain_ekf_misses_goals_that_ekf_bias_reaches():
+    """The loop mission's gyro has a bias (the scenario's): the EKF without a bias state turns by it, believes it
+    reached each goal and is truly there at only some; ekf+bias estimates the bias and reaches them all."""
+    sc = load_scenario(scenario_path("loop_mission"))
+    _, plain = drive_mission(sc, estimator_stream_factory=registry_factory("ekf"), estimator_name="ekf")
+    _, bias = drive_mission(sc, estimator_stream_factory=registry_factory("ekf+bias"), estimator_name="ekf+bias")
+    assert plain.goals_believed == 3 and plain.goals_reached < 3, plain.summary() + " | " + goals_line(plain)
+    assert bias.goals_reached == 3 and not bias.collision, bias.summary() + " | " + goals_line(bias)
+    assert plain.final_goal_error_m > 3 * bias.final_goal_error_m, (plain.summary(), bias.summary())
+
+
+def test_a_closed_loop_ekf_run_is_the_same_bag_each_time_and_replays_to_its_own_estimate(tmp_path):
+    sc = load_scenario(scenario_path("loop_mission"))
+    bags = []
+    for k in range(2):
+        rec, _ = drive_mission(sc, estimator_stream_factory=registry_factory("ekf+bias"), estimator_name="ekf+bias")
+        bags.append(write_bag(rec, tmp_path / f"run{k}" / "bag"))
+    assert folder_digest(bags[0]) == folder_digest(bags[1])
+    # open loop on the recorded messages, the same estimator gives the estimate the run steered on
+    replay = read_bag(bags[0])
+    from graphfuse.registry import get
+    log = run_estimator("ekf+bias", replay, get("ekf+bias").load_config(None))
+    est = replay["/odometry/filtered"]
+    n = min(len(log.states), len(est))
+    assert n > 500
+    np.testing.assert_allclose(log.states.pose[:n, :3], est["position"][:n], atol=1e-9)

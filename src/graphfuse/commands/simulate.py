@@ -3,7 +3,7 @@
 A route scenario is simulated open loop. A mission scenario ([mission] goals) is driven closed loop
 (graphfuse.sim.closed_loop): on ground truth (the truth-driven run, the upper bound) by default, or with
 `--estimator` on an estimator's belief: `module:attr` names a zero-argument factory of a StreamingEstimator (or
-one), a registry name its streaming form (graphfuse.registry.stream_estimator, when the build has it)."""
+one), a registry name its streaming form (graphfuse.registry.stream_estimator)."""
 from __future__ import annotations
 
 import sys
@@ -29,7 +29,7 @@ def add_parser(sub) -> None:
 
 def stream_factory(spec: str):
     """A zero-argument factory of a StreamingEstimator from --estimator: MODULE:ATTR (a factory, a class, or one
-    estimator object), or a registry name when graphfuse.registry has a streaming form of it."""
+    estimator object), or a registry name with a streaming form (the EKFs, AMCL)."""
     import importlib
 
     from graphfuse import registry
@@ -45,14 +45,14 @@ def stream_factory(spec: str):
         if not callable(obj):
             raise GraphfuseError(f"--estimator {spec}: neither a StreamingEstimator nor a factory of one")
         return obj
-    stream = getattr(registry, "stream_estimator", None)
+    from graphfuse.sim.closed_loop import RegistryStream
     est = registry.get(spec)                       # an unknown name is an error listing the estimators
-    if stream is None:
-        raise GraphfuseError(f"--estimator {spec}: the estimator has no streaming form yet (this build's "
-                             f"graphfuse.registry has no stream_estimator); give MODULE:ATTR of a StreamingEstimator "
-                             f"factory, or leave --estimator out to drive on the truth")
+    if not hasattr(est, "stream"):
+        raise GraphfuseError(f"--estimator {spec}: the estimator has no streaming form yet (the EKFs and AMCL have "
+                             f"one); give MODULE:ATTR of a StreamingEstimator factory, or leave --estimator out to "
+                             f"drive on the truth")
     config = est.load_config(None)
-    return lambda: stream(spec, config)
+    return lambda: RegistryStream(spec, config)
 
 
 def run(args) -> int:

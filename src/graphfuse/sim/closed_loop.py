@@ -207,6 +207,28 @@ def _anchored(belief, x0: float, y0: float, yaw0: float):
     return x, y, yaw
 
 
+class RegistryStream:
+    """A registered estimator's streaming form for drive_mission: created when the run starts
+    (graphfuse.registry.stream_estimator splits truth off and starts it on what is known before the first
+    message), then push / belief / finish pass through."""
+
+    def __init__(self, estimator: str, config):
+        self.name, self.config, self._stream = estimator, config, None
+
+    def start(self, static: Recording) -> None:
+        from graphfuse import registry
+        self._stream = registry.stream_estimator(self.name, static, self.config)
+
+    def push(self, name: str, rows: Topic) -> None:
+        self._stream.push(name, rows)
+
+    def belief(self, t_ns: int):
+        return self._stream.belief(t_ns)
+
+    def finish(self):
+        return self._stream.finish()
+
+
 def drive_mission(sc: dict, seed: int | None = None, estimator_stream_factory: StreamFactory | None = None,
                   faults=(), estimator_name: str = "") -> tuple[Recording, NavigationResult]:
     """Drive a validated mission scenario closed loop; see the module docstring. `estimator_stream_factory()`
@@ -228,7 +250,11 @@ def drive_mission(sc: dict, seed: int | None = None, estimator_stream_factory: S
             "scenario": _scenario_record(sc), "faults": [], "generator": "graphfuse.sim.closed_loop",
             "mode": "closed-loop", "estimator": name}
     if stream is not None:
-        stream.start(Recording(dict(static), {k: v for k, v in meta.items() if k in INPUT_METADATA_KEYS}))
+        # what is known before the first message: the static topics, and each sensor topic declared by its first
+        # message (name, type, frames: what an estimator without a config discovers its inputs from; not fed)
+        declared = {n: t.select(np.arange(min(1, len(t)))) for n, t in first.topics.items()
+                    if not n.startswith(TRUTH_PREFIX) and n not in static}
+        stream.start(Recording({**static, **declared}, {k: v for k, v in meta.items() if k in INPUT_METADATA_KEYS}))
     parts: dict[str, list[Topic]] = {}
     pending = _Pending()
 
