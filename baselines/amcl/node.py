@@ -34,6 +34,7 @@ import numpy as np
 from baselines.amcl import filter as pf
 from baselines.amcl.map import OccupancyMap
 from baselines.amcl.params import AmclParams
+from graphfuse import progress
 from graphfuse.errors import GraphfuseError
 from graphfuse.estimate_log import (
     ERROR,
@@ -330,7 +331,9 @@ class AmclNode:
         self._pending.sort()
         rest = []
         scans_by_chunk = None
-        for ts, k, seq, i in self._pending:
+        for n_done, (ts, k, seq, i) in enumerate(self._pending):
+            if n_done % 50 == 0:
+                progress.tick(n_done, len(self._pending))       # a terminal's bar (a no-op without one)
             if ts > bound:
                 rest.append((ts, k, seq, i))
                 continue
