@@ -252,9 +252,10 @@ def to_markdown(summary: dict) -> str:
         lines += [summary["description"], ""]
     if summary.get("findings"):
         lines += findings_markdown(summary["findings"], summary["faults"])
-    lines += ["## All numbers", "", "Online estimates against ground truth. NEES on (x, y, yaw), 3 dof: honest ≈ 3; bands are the "
-              "per-sample two-sided 95 % chi-square bands (honest ≈ 95 % in band). Columns are explained in "
-              "`graphfuse.summary`; every number is in summary.json.", ""]
+    lines += ["## All numbers", "", "Online estimates against ground truth (a recorded bag: against its reference). "
+              "NEES on (x, y, yaw), 3 dof: honest ≈ 3; bands are the per-sample two-sided 95 % chi-square bands "
+              "(honest ≈ 95 % in band). Columns are explained in `graphfuse.summary`; every number is in "
+              "summary.json.", ""]
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "|".join("---" for _ in head) + "|")
     for cells in body:
