@@ -173,8 +173,11 @@ def _slow_tiny_study_running(tmp_path):
     p = write_study(tmp_path, text, "study_tiny.toml")
     results = tmp_path / "results"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "tests"), os.environ.get("PYTHONPATH", "")])}
+    # as from a terminal, where Ctrl-C reaches the command: a test run started in the background of a shell
+    # without job control inherits SIGINT ignored, and Python keeps an ignored SIGINT ignored
     proc = subprocess.Popen([sys.executable, "-m", "graphfuse", "run", str(p), "--results", str(results),
-                             "--no-report"], env=env, stderr=subprocess.PIPE, text=True)
+                             "--no-report"], env=env, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     out = results / "tiny"
     deadline = time.monotonic() + 300          # a safety net against a hang, not a speed bound
     while not list(out.rglob("metrics.json")) and proc.poll() is None and time.monotonic() < deadline:
