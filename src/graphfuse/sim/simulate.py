@@ -209,29 +209,53 @@ def _wheel_odometry(sc, truth: Truth, rng, rng_delay, stamp, skid_stream=None) -
     m = idx.size
     # Covariance propagation of the midpoint odometry with wheel travel variance k^2 |d| per interval.
     var_l, var_r = k ** 2 * np.abs(dl), k ** 2 * np.abs(dr)
-    P = np.zeros((m, 6))                     # upper triangle xx xy xt yy yt tt; scalar maths is ~10x numpy 3x3
-    pxx = pxy = pxt = pyy = pyt = ptt = 0.0
+    P = np.zeros((m, 6))                     # upper triangle xx xy xt yy yt tt
+    state = (0.0,) * 6
     ib = 1.0 / b
     for i, (c, s_, d, vl, vr) in enumerate(zip(np.cos(yaw_mid).tolist(), np.sin(yaw_mid).tolist(), ds.tolist(),
                                                 var_l.tolist(), var_r.tolist())):
         if i == 0:
             continue
-        # P <- F P F' + G diag(vl, vr) G', F = [[1,0,-d s],[0,1,d c],[0,0,1]], G columns (left, right)
-        a, e = -d * s_, d * c
-        nxx = pxx + 2 * a * pxt + a * a * ptt
-        nxy = pxy + a * pyt + e * pxt + a * e * ptt
-        nxt = pxt + a * ptt
-        nyy = pyy + 2 * e * pyt + e * e * ptt
-        nyt = pyt + e * ptt
-        gxl, gxr = 0.5 * c + d * s_ * 0.5 * ib, 0.5 * c - d * s_ * 0.5 * ib
-        gyl, gyr = 0.5 * s_ - d * c * 0.5 * ib, 0.5 * s_ + d * c * 0.5 * ib
-        pxx = nxx + gxl * gxl * vl + gxr * gxr * vr
-        pxy = nxy + gxl * gyl * vl + gxr * gyr * vr
-        pxt = nxt + (-gxl * vl + gxr * vr) * ib
-        pyy = nyy + gyl * gyl * vl + gyr * gyr * vr
-        pyt = nyt + (-gyl * vl + gyr * vr) * ib
-        ptt = ptt + (vl + vr) * ib * ib
-        P[i] = (pxx, pxy, pxt, pyy, pyt, ptt)
+        state = wheel_covariance_step(state, c, s_, d, vl, vr, ib)
+        P[i] = state
+    pose_cov, twist_cov = wheel_covariances(P, var_l, var_r, q, b, dt, skid)
+    v, w = ds / dt, dth / dt
+    v[0] = w[0] = 0.0
+    st = stamp(idx)
+    zeros = np.zeros(m)
+    return Topic(WHEEL_TOPIC, "nav_msgs/msg/Odometry", st, st + _delays(rng_delay, m, cfg), _str(m, "odom"), {
+        "child_frame_id": _str(m, "base_link"),
+        "position": np.stack([x, y, zeros], axis=1),
+        "orientation": quat_from_rpy(zeros, zeros, yaw),
+        "pose_covariance": pose_cov,
+        "linear": np.stack([v, zeros, zeros], axis=1),
+        "angular": np.stack([zeros, zeros, w], axis=1),
+        "twist_covariance": twist_cov,
+    })
+
+
+def wheel_covariance_step(P: tuple, c: float, s_: float, d: float, vl: float, vr: float, ib: float) -> tuple:
+    """One step of the midpoint odometry's covariance, P <- F P F' + G diag(vl, vr) G' with
+    F = [[1,0,-d s],[0,1,d c],[0,0,1]] and G's columns the left and right wheel travel; P is the upper triangle
+    (xx xy xt yy yt tt) as scalars (scalar maths is ~10x numpy 3x3); ib = 1 / wheel base."""
+    pxx, pxy, pxt, pyy, pyt, ptt = P
+    a, e = -d * s_, d * c
+    nxx = pxx + 2 * a * pxt + a * a * ptt
+    nxy = pxy + a * pyt + e * pxt + a * e * ptt
+    nxt = pxt + a * ptt
+    nyy = pyy + 2 * e * pyt + e * e * ptt
+    nyt = pyt + e * ptt
+    gxl, gxr = 0.5 * c + d * s_ * 0.5 * ib, 0.5 * c - d * s_ * 0.5 * ib
+    gyl, gyr = 0.5 * s_ - d * c * 0.5 * ib, 0.5 * s_ + d * c * 0.5 * ib
+    return (nxx + gxl * gxl * vl + gxr * gxr * vr, nxy + gxl * gyl * vl + gxr * gyr * vr,
+            nxt + (-gxl * vl + gxr * vr) * ib, nyy + gyl * gyl * vl + gyr * gyr * vr,
+            nyt + (-gyl * vl + gyr * vr) * ib, ptt + (vl + vr) * ib * ib)
+
+
+def wheel_covariances(P: np.ndarray, var_l, var_r, q: float, b: float, dt: float, skid: dict):
+    """The wheel odometry's pose covariance (from the propagated (xx, xy, xt, yy, yt, tt) rows P) and twist
+    covariance (from the wheel-travel variances and the encoder quantisation q); shared with the stepper."""
+    m = len(P)
     pose_cov = np.zeros((m, 6, 6))
     pose_cov[:, [2, 3, 4], [2, 3, 4]] = UNOBSERVED_VAR
     for (i_, j_), col in zip(((0, 0), (0, 1), (0, 5), (1, 1), (1, 5), (5, 5)), P.T):
@@ -248,19 +272,7 @@ def _wheel_odometry(sc, truth: Truth, rng, rng_delay, stamp, skid_stream=None) -
         # What the driver believes (configured), not what its yaw rate is worth: the estimator must find out.
         twist_cov[:, 5, 5] = skid["reported_yaw_rate_sigma"] ** 2
         twist_cov[:, 0, 5] = twist_cov[:, 5, 0] = 0.0
-    v, w = ds / dt, dth / dt
-    v[0] = w[0] = 0.0
-    st = stamp(idx)
-    zeros = np.zeros(m)
-    return Topic(WHEEL_TOPIC, "nav_msgs/msg/Odometry", st, st + _delays(rng_delay, m, cfg), _str(m, "odom"), {
-        "child_frame_id": _str(m, "base_link"),
-        "position": np.stack([x, y, zeros], axis=1),
-        "orientation": quat_from_rpy(zeros, zeros, yaw),
-        "pose_covariance": pose_cov,
-        "linear": np.stack([v, zeros, zeros], axis=1),
-        "angular": np.stack([zeros, zeros, w], axis=1),
-        "twist_covariance": twist_cov,
-    })
+    return pose_cov, twist_cov
 
 
 def _imu(sc, truth: Truth, rng, rng_delay, stamp, orientation_stream=None):
@@ -301,15 +313,20 @@ def _imu(sc, truth: Truth, rng, rng_delay, stamp, orientation_stream=None):
         ori_cov = np.zeros((m, 3, 3))
         ori_cov[:, 0, 0] = -1.0
     st = stamp(idx)
-    topic = Topic(IMU_TOPIC, "sensor_msgs/msg/Imu", st, st + _delays(rng_delay, m, cfg), _str(m, "imu_link"), {
+    return imu_topic(st, st + _delays(rng_delay, m, cfg), gyro, accel, orientation, ori_cov, sg, sa), bias_g, bias_a
+
+
+def imu_topic(stamp, recv, gyro, accel, orientation, ori_cov, sigma_gyro: float, sigma_accel: float) -> Topic:
+    """sensor_msgs/Imu rows in imu_link (the open-loop simulation and the closed-loop stepper share it)."""
+    m = len(stamp)
+    return Topic(IMU_TOPIC, "sensor_msgs/msg/Imu", stamp, recv, _str(m, "imu_link"), {
         "orientation": orientation,
         "orientation_covariance": ori_cov,
         "angular_velocity": gyro,
-        "angular_velocity_covariance": np.tile(np.eye(3) * sg ** 2, (m, 1, 1)),
+        "angular_velocity_covariance": np.tile(np.eye(3) * sigma_gyro ** 2, (m, 1, 1)),
         "linear_acceleration": accel,
-        "linear_acceleration_covariance": np.tile(np.eye(3) * sa ** 2, (m, 1, 1)),
+        "linear_acceleration_covariance": np.tile(np.eye(3) * sigma_accel ** 2, (m, 1, 1)),
     })
-    return topic, bias_g, bias_a
 
 
 def _base_rotation(truth: Truth, idx) -> np.ndarray:

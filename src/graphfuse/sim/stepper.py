@@ -35,7 +35,8 @@ import numpy as np
 from graphfuse.recording import Recording, Topic
 from graphfuse.sim.mapping import occupancy_grid_topic
 from graphfuse.sim.simulate import (IMU_TOPIC, SCAN_TOPIC, STREAMS, TRUTH_ACCEL_BIAS, TRUTH_GYRO_BIAS, TRUTH_ODOM,
-                                    UNOBSERVED_VAR, WHEEL_TOPIC, _delays, _str, _tf_static)
+                                    WHEEL_TOPIC, _delays, _str, _tf_static, imu_topic,
+                                    wheel_covariance_step, wheel_covariances)
 from graphfuse.sim.world import World
 from graphfuse.transforms import quat_from_rpy, rpy_to_matrix, wrap_angle
 
@@ -228,38 +229,13 @@ class Stepper:
             self.drv = [x, y, yaw]
             vl, vr = k ** 2 * abs(dl), k ** 2 * abs(dr)
             if not first:
-                pxx, pxy, pxt, pyy, pyt, ptt = self.P
-                a, e, d = -ds * s_, ds * c, ds
-                nxx = pxx + 2 * a * pxt + a * a * ptt
-                nxy = pxy + a * pyt + e * pxt + a * e * ptt
-                nxt = pxt + a * ptt
-                nyy = pyy + 2 * e * pyt + e * e * ptt
-                nyt = pyt + e * ptt
-                gxl, gxr = 0.5 * c + d * s_ * 0.5 * ib, 0.5 * c - d * s_ * 0.5 * ib
-                gyl, gyr = 0.5 * s_ - d * c * 0.5 * ib, 0.5 * s_ + d * c * 0.5 * ib
-                self.P = (nxx + gxl * gxl * vl + gxr * gxr * vr, nxy + gxl * gyl * vl + gxr * gyr * vr,
-                          nxt + (-gxl * vl + gxr * vr) * ib, nyy + gyl * gyl * vl + gyr * gyr * vr,
-                          nyt + (-gyl * vl + gyr * vr) * ib, ptt + (vl + vr) * ib * ib)
+                self.P = wheel_covariance_step(self.P, c, s_, ds, vl, vr, ib)
             for key, val in (("x", x), ("y", y), ("yaw", yaw), ("v", 0.0 if first else ds / dt),
                              ("w", 0.0 if first else dth / dt), ("P", self.P if not first else (0.0,) * 6),
                              ("vl", vl), ("vr", vr)):
                 rows[key].append(val)
         P = np.array(rows["P"], float).reshape(m, 6)
-        pose_cov = np.zeros((m, 6, 6))
-        pose_cov[:, [2, 3, 4], [2, 3, 4]] = UNOBSERVED_VAR
-        for (i_, j_), col in zip(((0, 0), (0, 1), (0, 5), (1, 1), (1, 5), (5, 5)), P.T):
-            pose_cov[:, i_, j_] = pose_cov[:, j_, i_] = col
-        qvar = 2.0 * q ** 2 / 12.0
-        sl, sr = np.array(rows["vl"]) + qvar, np.array(rows["vr"]) + qvar
-        twist_cov = np.zeros((m, 6, 6))
-        twist_cov[:, [2, 3, 4], [2, 3, 4]] = UNOBSERVED_VAR
-        twist_cov[:, 0, 0] = (sl + sr) / 4.0 / dt ** 2
-        twist_cov[:, 1, 1] = twist_cov[:, 0, 0]
-        twist_cov[:, 5, 5] = (sl + sr) / b ** 2 / dt ** 2
-        twist_cov[:, 0, 5] = twist_cov[:, 5, 0] = (sr - sl) / (2.0 * b) / dt ** 2
-        if skid["enabled"]:
-            twist_cov[:, 5, 5] = skid["reported_yaw_rate_sigma"] ** 2
-            twist_cov[:, 0, 5] = twist_cov[:, 5, 0] = 0.0
+        pose_cov, twist_cov = wheel_covariances(P, np.array(rows["vl"]), np.array(rows["vr"]), q, b, dt, skid)
         st = self.t_ns(idx[pick])
         zeros = np.zeros(m)
         xs, ys, yaws = (np.array(rows[key], float) for key in ("x", "y", "yaw"))
@@ -328,15 +304,7 @@ class Stepper:
             ori_cov = np.zeros((m, 3, 3))
             ori_cov[:, 0, 0] = -1.0
         st = self.t_ns(idx[pick])
-        topic = Topic(IMU_TOPIC, "sensor_msgs/msg/Imu", st, st.copy(), _str(m, "imu_link"), {
-            "orientation": orientation,
-            "orientation_covariance": ori_cov,
-            "angular_velocity": gyro,
-            "angular_velocity_covariance": np.tile(np.eye(3) * sg ** 2, (m, 1, 1)),
-            "linear_acceleration": accel,
-            "linear_acceleration_covariance": np.tile(np.eye(3) * sa ** 2, (m, 1, 1)),
-        })
-        return topic, bias_g, bias_a
+        return imu_topic(st, st.copy(), gyro, accel, orientation, ori_cov, sg, sa), bias_g, bias_a
 
     def _beams(self):
         cfg = self.sc["sensors"]["laser"]
