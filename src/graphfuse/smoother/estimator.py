@@ -88,7 +88,9 @@ class RoverSmoother:
     def __init__(self, inputs: Recording, cfg: dict, name: str = "smoother", extra_sources=()):
         self.wall0 = time.perf_counter()
         self.cfg, self.name = cfg, name
-        self.dlog, self.innov = DiagnosticRecorder(), InnovationRecorder()
+        # the input streams' diagnostics (wheel_stream, imu_stream) apart from the run's: the streaming form
+        # (smoother/streaming.py) builds the streams again at finish from every message and replaces them
+        self.sdlog, self.dlog, self.innov = DiagnosticRecorder(), DiagnosticRecorder(), InnovationRecorder()
         self.sel = cfg.get("_selection") or default_selection(cfg)
         tf = inputs.static_tf()
         for text in cfg.get("_static_tf", []):
@@ -108,12 +110,12 @@ class RoverSmoother:
         if self.sel.sensor_timeout is not None:      # robot_localization's sensor_timeout, for both sensors
             wcfg["timeout"] = icfg["timeout"] = max(self.sel.sensor_timeout, 1e-3)
         cfg = self.cfg = {**cfg, "wheel": wcfg, "imu": icfg}
-        self.wheel = wheel_stream(inputs, self.odom_name, wcfg, self.t0, self.dlog) if self.odom_name else None
+        self.wheel = wheel_stream(inputs, self.odom_name, wcfg, self.t0, self.sdlog) if self.odom_name else None
         if self.wheel is not None and self.wheel.t.size < 2:
-            self.dlog.add(self.t0, ERROR, self.odom_name, "no usable odometry message: running without the wheels")
+            self.sdlog.add(self.t0, ERROR, self.odom_name, "no usable odometry message: running without the wheels")
             self.wheel = None
         self.base = self.sel.base_frame or (self.wheel.child if self.wheel else "base_link")
-        self.imu = imu_stream(inputs, self.imu_name, icfg, self.base, tf, self.t0, self.dlog) if self.imu_name else None
+        self.imu = imu_stream(inputs, self.imu_name, icfg, self.base, tf, self.t0, self.sdlog) if self.imu_name else None
         for stream, c, what in ((self.wheel, wcfg, "wheel"), (self.imu, icfg, "imu")):
             # a gap is a gap only when it is longer than the sensor's own rhythm: robot_localization's
             # sensor_timeout (one filter period) would split a 10 Hz odometry into pieces
@@ -297,20 +299,32 @@ class RoverSmoother:
 
     # -- the keyframe loop ------------------------------------------------------------------------------------
     def run(self) -> EstimateLog:
+        self.begin()
+        self.first_keyframe()
+        for k in range(1, self.n_kf):
+            if k % 50 == 0:
+                progress.tick(k, self.n_kf)
+            self.advance(k)
+        return self.end()
+
+    def begin(self) -> None:
+        """Before the first keyframe: the collectors and the run's counters."""
         self.states, self.smoothed_parts, self.resets = StateCollector(), [], []
         self.consecutive, self.last_reset_k, self.imu_disabled_at = 0, -2, None
         self.gtsam_s, self.update_s = 0.0, []
         self.every = self.cfg["solver"]["marginals_every"]
         self.last_cov, self.cov_world, self.cov_v = (None, None), np.full((6, 6), np.nan), np.zeros((3, 3))
-        self.first_keyframe()
-        for k in range(1, self.n_kf):
-            if k % 50 == 0:
-                progress.tick(k, self.n_kf)
-            s = self.step(k)
-            self.solve(s)
-            self.log_online(k, s.b)
-            for src in self.post:      # loop closures: they need keyframe k's logged estimate and covariance
-                src.after_update(k, s.b)
+
+    def advance(self, k: int) -> None:
+        """Keyframe k: the sources' step, the update, the online state logged, the post-update sources."""
+        s = self.step(k)
+        self.solve(s)
+        self.log_online(k, s.b)
+        for src in self.post:      # loop closures: they need keyframe k's logged estimate and covariance
+            src.after_update(k, s.b)
+
+    def end(self) -> EstimateLog:
+        """After the last keyframe: the final segment's smoothed states, then the log."""
         self.harvest(self.n_kf, trusted=True)
         return self.log()
 
@@ -447,11 +461,23 @@ class RoverSmoother:
             meta["closures"] = self.loop.closures if self.loop else []
             timing["scan_match_s"] = self.scans.match_s
             timing["closure_update_s"] = self.loop.update_s if self.loop else []
+        diagnostics = DiagnosticRecorder()
+        diagnostics.rows = self.sdlog.rows + self.dlog.rows
         return EstimateLog(self.name, self.wheel.frame if self.wheel else "odom", self.base, online,
-                           self.innov.build(), self.dlog.build(), smoothed_table, meta)
+                           self.innov.build(), diagnostics.build(), smoothed_table, meta)
+
+
+def streams(cfg: dict) -> bool:
+    """The configuration has a streaming form (smoother/streaming.py): an online solver without scan matching."""
+    return cfg["solver"]["kind"] != "batch" and not cfg["scan"]["enabled"]
 
 
 def run_smoother(inputs: Recording, cfg: dict, name: str = "smoother", extra_sources=()) -> EstimateLog:
+    """The batch run: for iSAM2 and fixed-lag without scans the streaming loop with every topic pushed whole
+    (smoother/streaming.py: the keyframe loop over the whole recording, the same log); else the keyframe loop."""
+    if streams(cfg):
+        from graphfuse.smoother.streaming import SmootherStream
+        return SmootherStream(cfg, name, extra_sources).run(inputs)
     return RoverSmoother(inputs, cfg, name, extra_sources).run()
 
 
@@ -487,3 +513,15 @@ class SmootherEstimator:
 
     def run(self, inputs: Recording, config, extra_sources=()) -> EstimateLog:
         return run_smoother(inputs, config, self.name, extra_sources)
+
+    def stream(self, static: Recording, config=None, extra_sources=()):
+        """A started streaming smoother (graphfuse.streaming; smoother/streaming.py): push messages, ask
+        belief(t), finish(). smoother-batch has none (it solves once over the whole recording); smoother-scan
+        has none yet (its scans and loop closures are set up over the whole recording)."""
+        from graphfuse.smoother.streaming import SmootherStream
+        cfg = self.load_config(None) if config is None else config
+        if cfg["solver"]["kind"] == "batch":
+            raise GraphfuseError(f"{self.name} solves once over the whole recording: no streaming form")
+        s = SmootherStream(cfg, self.name, extra_sources)
+        s.start(static)
+        return s

@@ -24,7 +24,7 @@ from graphfuse.errors import GraphfuseError
 from graphfuse.estimate_log import ERROR, WARN, DiagnosticRecorder
 from graphfuse.limits import beyond
 from graphfuse.reasons import CLOCK_JUMP, NONFINITE, STAMP_BACKWARDS, first
-from graphfuse.recording import Recording, clock_jumps
+from graphfuse.recording import CLOCK_JUMP_S, Recording, clock_jumps
 from graphfuse.topics import ROLES, resolve_topic
 from graphfuse.transforms import TfTree, quat_to_rpy
 
@@ -53,8 +53,11 @@ def detect_topics(rec: Recording, odom: str, imu: str, use_odom: bool = True,
     return o, i, notes
 
 
-def _clock_plausible(topic, name: str, diag: DiagnosticRecorder) -> np.ndarray:
-    jumped = clock_jumps(topic)
+def _clock_plausible(topic, name: str, diag: DiagnosticRecorder, lag_median: float | None = None) -> np.ndarray:
+    if lag_median is None:
+        jumped = clock_jumps(topic)
+    else:      # streaming: the median stamp-to-receive lag fixed at the set-up (recording.clock_jumps' test)
+        jumped = np.abs((topic.stamp - topic.recv).astype(np.float64) * 1e-9 - lag_median) > CLOCK_JUMP_S
     if jumped.any():
         diag.add(int(topic.recv[np.argmax(jumped)]), WARN, name, f"{int(jumped.sum())} messages dropped: "
                                                                   f"{CLOCK_JUMP} ({first(jumped)})")
@@ -129,9 +132,12 @@ class ImuStream:
     orientation: np.ndarray | None = None   # (N, 4) x y z w of the IMU frame in its world; None: not provided
     orientation_ok: np.ndarray | None = None  # (N,) this message carries a usable orientation
     orientation_var: np.ndarray | None = None  # (N, 3) roll pitch yaw variances from the message
+    complete: bool = True      # every message is in (a batch run); False while streaming: the newest sample
+                               # holds only up to the next one, not `timeout` beyond (imu_samples)
 
 
-def wheel_stream(rec: Recording, name: str, cfg: dict, t0: int, diag: DiagnosticRecorder) -> WheelStream:
+def wheel_stream(rec: Recording, name: str, cfg: dict, t0: int, diag: DiagnosticRecorder,
+                 lag_median: float | None = None) -> WheelStream:
     topic = rec[name]
     twist = np.concatenate([topic["linear"][:, :2], topic["angular"][:, 2:3]], axis=1)
     cov = topic["twist_covariance"][:, [0, 1, 5]][:, :, [0, 1, 5]] * cfg["covariance_scale"]
@@ -143,7 +149,7 @@ def wheel_stream(rec: Recording, name: str, cfg: dict, t0: int, diag: Diagnostic
     if not ok.all():
         diag.add(int(topic.stamp[0]), WARN, name, f"{int((~ok).sum())} messages dropped: {NONFINITE} "
                                                        f"({first(~ok)})")
-    ok &= _clock_plausible(topic, name, diag)
+    ok &= _clock_plausible(topic, name, diag, lag_median)
     ok &= _within_limits(topic, name, diag, (("linear", twist[:, :2], cfg["max_speed"], "m/s"),
                                              ("angular.z", twist[:, 2:], cfg["max_yaw_rate"], "rad/s")))
     cov_finite = _finite_rows(cov)
@@ -184,14 +190,14 @@ def wheel_stream(rec: Recording, name: str, cfg: dict, t0: int, diag: Diagnostic
 
 
 def imu_stream(rec: Recording, name: str, cfg: dict, base_frame: str, tf: TfTree, t0: int,
-               diag: DiagnosticRecorder) -> ImuStream | None:
+               diag: DiagnosticRecorder, lag_median: float | None = None) -> ImuStream | None:
     topic = rec[name]
     gyro, acc = topic["angular_velocity"], topic["linear_acceleration"]
     ok = _finite_rows(gyro, acc)
     if not ok.all():
         diag.add(int(topic.stamp[0]), WARN, name, f"{int((~ok).sum())} messages dropped: {NONFINITE} "
                                                        f"({first(~ok)})")
-    ok &= _clock_plausible(topic, name, diag)
+    ok &= _clock_plausible(topic, name, diag, lag_median)
     ok &= _within_limits(topic, name, diag, (("angular_velocity", gyro, cfg["max_angular_rate"], "rad/s"),
                                              ("linear_acceleration", acc, cfg["max_acceleration"], "m/s^2")))
     if not ok.any():
@@ -314,14 +320,15 @@ def integrate_twist(w: WheelStream, a: float, b: float, timeout: float, yaw_rate
 
 def imu_samples(imu: ImuStream, a: float, b: float, timeout: float):
     """IMU samples applied over (a, b] with a zero-order hold forward: [(gyro, acc, dt), ...] and the seconds
-    covered. A sample older than `timeout` before the next one does not bridge the gap."""
+    covered. A sample older than `timeout` before the next one does not bridge the gap. The last sample of a
+    complete stream holds for `timeout`; the newest of a stream still arriving (streaming) holds for nothing."""
     t = imu.t
     lo = max(np.searchsorted(t, a, side="right") - 1, 0)
     hi = np.searchsorted(t, b, side="left")
     out = []
     covered = 0.0
     for i in range(lo, hi):
-        t_next = t[i + 1] if i + 1 < t.size else t[i] + timeout
+        t_next = t[i + 1] if i + 1 < t.size else t[i] + timeout if imu.complete else math.inf
         if t_next - t[i] > timeout:
             continue
         dt = min(t_next, b) - max(t[i], a)
