@@ -213,6 +213,18 @@ def test_the_plain_ekf_misses_goals_that_ekf_bias_reaches():
     assert plain.final_goal_error_m > 3 * bias.final_goal_error_m, (plain.summary(), bias.summary())
 
 
+def test_the_smoother_reaches_the_goals_the_plain_ekf_misses():
+    """The smoother estimates the gyro bias (IMU preintegration with a bias state): driven on its streaming belief
+    (the newest keyframe propagated by the IMU since) it reaches the loop mission's goals that the plain EKF,
+    turning by the bias, believes it reached but misses."""
+    sc = load_scenario(scenario_path("loop_mission"))
+    _, plain = drive_mission(sc, estimator_stream_factory=registry_factory("ekf"), estimator_name="ekf")
+    _, sm = drive_mission(sc, estimator_stream_factory=registry_factory("smoother"), estimator_name="smoother")
+    assert plain.goals_reached < 3, plain.summary() + " | " + goals_line(plain)
+    assert sm.goals_reached == 3 and not sm.collision, sm.summary() + " | " + goals_line(sm)
+    assert plain.final_goal_error_m > 3 * sm.final_goal_error_m, (plain.summary(), sm.summary())
+
+
 def test_a_closed_loop_ekf_run_is_the_same_bag_each_time_and_replays_to_its_own_estimate(tmp_path):
     sc = load_scenario(scenario_path("loop_mission"))
     bags = []
