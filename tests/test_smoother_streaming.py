@@ -62,6 +62,17 @@ def test_streamed_loop_is_the_batch_run(simulated):
     assert_same_log(registry.run_estimator("smoother", rec, cfg), log)
 
 
+def test_streamed_real_test2_is_the_batch_run_with_configured_densities(test2_bag):
+    """robot_localization's test2.bag and YAML, streamed at 7 ms: bitwise the batch run once the IMU densities
+    are configured (from the data, a still start shows less noise than the whole drive: streaming.py)."""
+    from graphfuse.io.bag import read_bag
+    rec = read_bag(test2_bag)
+    cfg = registry.get("smoother").load_config(str(test2_bag.parent / "test_ekf_localization_node_bag2.yaml"),
+                                               **{"imu.gyro_noise_density": 0.0025, "imu.accel_noise_density": 0.039})
+    log, _ = streamed("smoother", rec, cfg, step=7_000_000)
+    assert_same_log(registry.run_estimator("smoother", rec, cfg), log)
+
+
 def test_densities_from_data_differ_only_in_rounding(simulated):
     """The one whole-recording choice that differs on steady data: the IMU rate from the median period."""
     rec = simulated("straight_turn_straight")

@@ -3,6 +3,11 @@
 Registry entries: `smoother` (iSAM2), `smoother-fixed-lag` (IncrementalFixedLagSmoother), `smoother-batch`
 (Levenberg-Marquardt over the whole graph, the offline reference). The estimator name picks the solver.
 `smoother-scan`: iSAM2 with scan-match factors and loop closures (graphfuse.scanmatch).
+
+Streaming (graphfuse.streaming, smoother/streaming.py): `smoother` and `smoother-fixed-lag` have `stream(static,
+config)`, and their batch run is that loop with every topic pushed whole. `smoother-batch` has none (it solves
+once over the whole recording); `smoother-scan` has none yet (its scans and loop closures are set up over the
+whole recording).
 """
 from graphfuse.smoother.estimator import RoverSmoother, SmootherEstimator, run_smoother
 

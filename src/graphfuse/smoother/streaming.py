@@ -7,7 +7,7 @@ Streaming, one message at a time, the smoother works as it would on the whole re
 each keyframe as soon as what it reads is final:
 
 - **Set-up (at initialisation)**: the RoverSmoother is set up from the messages received so far, once both
-  selected topics (odometry, IMU) have a message (or 1 s of receive time after the first one: a sensor that never
+  selected topics (odometry, IMU) have two messages (or 1 s of receive time after the first one: a sensor that never
   speaks) and the first keyframe can be made. What the batch set-up takes from the whole recording is taken from
   those messages and then kept: the time origin t0 (the first stamps), the IMU noise densities (the message
   covariances' median, the measured spread, the IMU rate as 1 / the median message period), the gap timeouts
@@ -16,8 +16,12 @@ each keyframe as soon as what it reads is final:
   the IMU and base frames. These are the only places where a streamed run can differ from the batch run: on a
   recording whose message periods are steady they make the same decisions, but a median over the first messages
   is not the median over all of them in the last bits (e.g. the IMU rate from 1 s of data vs 60 s), and the noise
-  density enters every factor: the streamed log then equals the batch one to rounding, not bitwise.
-  `tests/test_smoother_streaming.py` measures it.
+  density enters every factor: the streamed log then equals the batch one to rounding, not bitwise (the
+  simulated drives: online poses within 3e-12 m). The measured spread (imu.noise_from_data) can differ much more:
+  a rover standing at the start shows the sensor noise only, the whole recording its driving vibration (test2.bag:
+  gyro 0.0007 vs 0.0025, accelerometer 0.0007 vs 0.039 per sqrt(Hz); online poses up to 0.4 m apart). With the
+  IMU noise densities configured (imu.gyro_noise_density, imu.accel_noise_density) the streamed run is the batch
+  run bitwise on the simulated drives and on test2.bag (`tests/test_smoother_streaming.py`).
 - **Keyframe k** (interval (a, b]) is made when each stream is final through b: it holds a message stamped after
   b, or the receive clock (the newest belief time or receive time) is past b, and past the newest message +
   that sensor's gap timeout (a gap is then known), by more than the topic's largest receive lag so far +
@@ -306,7 +310,7 @@ class SmootherStream:
     def _try_setup(self, rec: Recording) -> bool:
         if self._roles is None:
             self._roles = self._selected(rec)
-        silent = [n for n in self._roles if not self._chunks.get(n)]
+        silent = [n for n in self._roles if sum(len(c) for c in self._chunks.get(n) or ()) < 2]
         if silent and (self._first_recv is None or self._now < self._first_recv + int(SILENT_SENSOR_S * 1e9)):
             return False
         try:
@@ -356,13 +360,21 @@ class SmootherStream:
             self._next_k += 1
 
     def _selected(self, rec: Recording) -> tuple:
-        """The odometry and IMU topics the smoother will use (for the set-up's wait on a silent sensor)."""
-        from graphfuse.smoother.inputs import detect_topics
+        """The odometry and IMU topics the smoother may use, declared or pushed (for the set-up's wait on a silent
+        sensor): the configured ones, else every topic of the role's type (a declared topic has no rows yet)."""
         from graphfuse.smoother.selection import default_selection
+        from graphfuse.topics import ROLES
         sel = self.cfg.get("_selection") or default_selection(self.cfg)
-        o, i, _ = detect_topics(rec, sel.wheel.topic if sel.wheel else "", sel.imu.topic if sel.imu else "",
-                                use_odom=sel.wheel is not None, use_imu=sel.imu is not None)
-        return tuple(n for n in (o, i) if n)
+        out = []
+        for role, part in (("odom", sel.wheel), ("imu", sel.imu)):
+            if part is None:
+                continue
+            want = part.topic
+            names = [n for n, t in rec.topics.items() if t.msgtype == ROLES[role]]
+            if want:
+                names = [n for n in names if n in (want, "/" + want)] or names
+            out += names
+        return tuple(out)
 
     # -- belief -------------------------------------------------------------------------------------------
     def _propagated(self, t_ns: int) -> Belief:
