@@ -48,9 +48,9 @@ def stream_factory(spec: str):
     from graphfuse.sim.closed_loop import RegistryStream
     est = registry.get(spec)                       # an unknown name is an error listing the estimators
     if not hasattr(est, "stream"):
-        raise GraphfuseError(f"--estimator {spec}: the estimator has no streaming form yet (the EKFs and AMCL have "
-                             f"one); give MODULE:ATTR of a StreamingEstimator factory, or leave --estimator out to "
-                             f"drive on the truth")
+        raise GraphfuseError(f"--estimator {spec}: the estimator has no streaming form (the EKFs, AMCL, smoother and "
+                             f"smoother-fixed-lag have one); give MODULE:ATTR of a StreamingEstimator factory, or "
+                             f"leave --estimator out to drive on the truth")
     config = est.load_config(None)
     return lambda: RegistryStream(spec, config)
 
