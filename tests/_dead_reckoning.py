@@ -127,3 +127,17 @@ class DeadReckoningStream:
 def dead_reckoning_stream() -> DeadReckoningStream:
     """The zero-argument factory `graphfuse simulate --estimator tests._dead_reckoning:dead_reckoning_stream`."""
     return DeadReckoningStream()
+
+
+class StreamingDeadReckoning(DeadReckoning):
+    """The dead reckoning with a streaming form (`stream(static, config)`, as registry.stream_estimator takes it):
+    a stand-in for an estimator whose streaming form lands after the study that names it was written."""
+
+    def stream(self, static: Recording, config) -> DeadReckoningStream:
+        s = DeadReckoningStream()
+        s.name = self.name
+        s.start(static)
+        return s
+
+
+STREAMING_DEAD_RECKONING = StreamingDeadReckoning("dead-reckoning-streaming")

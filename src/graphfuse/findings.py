@@ -81,7 +81,9 @@ def _ev(scenario: str, fault: str, estimator: str) -> dict:
 
 
 def build_findings(summary: dict) -> dict:
-    ok = [r for r in summary["rows"] if r.get("status") == "ok"]
+    missions = set(summary.get("missions") or [])
+    all_ok = [r for r in summary["rows"] if r.get("status") == "ok"]
+    ok = [r for r in all_ok if r["scenario"] not in missions]      # the open-loop answers; missions: navigation
     first_seed = {}                   # a study over several seeds: the findings read each scenario's first seed
     for r in ok:
         first_seed[r["scenario"]] = min(first_seed.get(r["scenario"], r.get("seed") or 0), r.get("seed") or 0)
@@ -102,8 +104,114 @@ def build_findings(summary: dict) -> dict:
                   + _bias_statements(by, scenarios, estimators) + _heading_statements(by, scenarios, estimators)
                   + _dropout_statements(by, scenarios, estimators) + _smoothness_statements(by, scenarios, estimators)
                   + _recording_statements(summary, ok))
-    return {"thresholds": dict(THRESHOLDS), "nees_band": list(chi2_band(3, 1, THRESHOLDS["confidence"])),
-            "matrices": matrices, "statements": statements}
+    out = {"thresholds": dict(THRESHOLDS), "nees_band": list(chi2_band(3, 1, THRESHOLDS["confidence"])),
+           "matrices": matrices, "statements": statements}
+    if missions:
+        out["navigation"] = navigation_matrices(summary)
+        statements += _navigation_statements(out["navigation"], faults)
+    return out
+
+
+# --------------------------------------------------------------------------------------------- navigation
+TRUTH_CASE, TRUTH_ESTIMATOR = "truth-driven", "truth"       # graphfuse.study.TRUTH_DRIVEN, TRUTH
+
+
+def _mean(values) -> float | None:
+    v = [x for x in (_num(x) for x in values) if x is not None]
+    return sum(v) / len(v) if v else None
+
+
+def navigation_cell(rows: list[dict], failed: int = 0) -> dict:
+    """One (mission, case, estimator) over its seeds: goals truly reached / goals (the success rate), the runs
+    that believed a goal reached where it was not, collisions, and means of the other navigation and error
+    columns (the ratios over the runs that have them: both runs completed)."""
+    reached = sum(int(r.get("goals_reached") or 0) for r in rows)
+    total = sum(int(r.get("goals_total") or 0) for r in rows)
+    wrong = sum(1 for r in rows if (r.get("goals_believed") or 0) > (r.get("goals_reached") or 0))
+    return {"runs": len(rows), "failed": failed, "seeds": sorted(r.get("seed") for r in rows),
+            "goals_reached": reached, "goals_total": total, "success_rate": reached / total if total else None,
+            "goals_believed": sum(int(r.get("goals_believed") or 0) for r in rows),
+            "believed_wrongly_runs": wrong, "believed_wrongly_share": wrong / len(rows) if rows else None,
+            "collisions": sum(1 for r in rows if r.get("collision")),
+            "completed": sum(1 for r in rows if r.get("nav_completed")),
+            "final_goal_error_m": _mean(r.get("final_goal_error_m") for r in rows),
+            "time_ratio": _mean(r.get("nav_time_ratio") for r in rows),
+            "path_ratio": _mean(r.get("nav_path_ratio") for r in rows),
+            "ate_m": _mean(r.get("ate_m") for r in rows), "nees_mean": _mean(r.get("nees_mean") for r in rows)}
+
+
+def navigation_matrices(summary: dict) -> dict:
+    """Per mission: estimator x case cells over the seeds (navigation_cell), the truth-driven run's cell, and the
+    estimators the plan skipped on the missions (no streaming form) with why."""
+    out = {}
+    skipped = {e: why for e, why in summary.get("mission_skipped") or []}
+    for s in summary.get("missions") or []:
+        rows = [r for r in summary["rows"] if r["scenario"] == s]
+        cells: dict[str, dict] = {}
+        for e in summary["estimators"]:
+            for f in summary["faults"]:
+                mine = [r for r in rows if r["estimator"] == e and r["fault"] == f]
+                ok = [r for r in mine if r.get("status") == "ok"]
+                if mine:
+                    cells.setdefault(e, {})[f] = navigation_cell(ok, len(mine) - len(ok))
+        truth = [r for r in rows if r["fault"] == TRUTH_CASE and r["estimator"] == TRUTH_ESTIMATOR]
+        t_ok = [r for r in truth if r.get("status") == "ok"]
+        out[s] = {"cells": cells, "truth": navigation_cell(t_ok, len(truth) - len(t_ok)) if truth else None,
+                  "skipped": {e: why for e, why in skipped.items() if e not in cells}}
+    return out
+
+
+def _pct_text(v) -> str:
+    return "–" if v is None else f"{100 * v:.0f} %"
+
+
+def _navigation_statements(navigation: dict, faults: list) -> list[dict]:
+    out = []
+    for s, nav in navigation.items():
+        cells, truth = nav["cells"], nav["truth"]
+        if not cells and not truth:
+            continue
+        seeds = max([c["runs"] for m in cells.values() for c in m.values()] + [truth["runs"] if truth else 0])
+        parts = [f"{s} over {seeds} seeds, goals truly reached / goals"]
+        if truth:
+            parts.append(f"the truth-driven run {_pct_text(truth['success_rate'])}")
+        nominal = [(e, m[NOMINAL]) for e, m in cells.items() if NOMINAL in m]
+        if nominal:
+            parts.append("nominal: " + ", ".join(f"{e} {_pct_text(c['success_rate'])}" for e, c in nominal))
+        worst = []
+        for e, m in cells.items():
+            fs = [(f, c) for f, c in m.items() if f != NOMINAL and c["success_rate"] is not None]
+            if fs:
+                f, c = min(fs, key=lambda fc: fc[1]["success_rate"])
+                worst.append(f"{e} {_pct_text(c['success_rate'])} ({f})")
+        if worst:
+            parts.append("lowest under a fault: " + ", ".join(worst))
+        text = "; ".join(parts)
+        wrong = [(e, f, c) for e, m in cells.items() for f, c in m.items() if c["believed_wrongly_runs"]]
+        runs = sum(c["runs"] for m in cells.values() for c in m.values())
+        if runs:
+            text += (f"; {sum(c['believed_wrongly_runs'] for _, _, c in wrong)} of {runs} runs believed a goal "
+                     f"reached where it was not")
+            by_est: dict[str, int] = {}
+            for e, _, c in wrong:
+                by_est[e] = by_est.get(e, 0) + c["believed_wrongly_runs"]
+            if by_est:
+                text += " (" + ", ".join(f"{e} {n}" for e, n in by_est.items()) + ")"
+        collisions = sum(c["collisions"] for m in cells.values() for c in m.values())
+        if collisions:
+            text += f"; {collisions} collisions"
+        if nav["skipped"]:
+            text += "; not run (no streaming form): " + ", ".join(nav["skipped"])
+        out.append({"kind": "navigation", "scenario": s, "text": text,
+                    "numbers": {e: {f: c["success_rate"] for f, c in m.items()} for e, m in cells.items()}
+                    | ({TRUTH_ESTIMATOR: {TRUTH_CASE: truth["success_rate"]}} if truth else {}),
+                    "evidence": [{"scenario": s, "fault": "navigation", "estimator": "", "anchor":
+                                  navigation_anchor(s)}]})
+    return out
+
+
+def navigation_anchor(mission: str) -> str:
+    return f"navigation-{mission}"
 
 
 def _grouped(items: list, value=None) -> str:
@@ -289,7 +397,8 @@ KIND_HEADINGS = {"fault": "Which faults hurt which estimator, and did its innova
                  "consistency": "Was the uncertainty honest (nominal data)",
                  "bias": "Gyro-bias recovery (nominal data)", "heading": "Heading drift (nominal data)",
                  "dropout": "Recovery after the IMU dropout", "smoothness": "Smoothness: a 10x weaker IMU (R x10)",
-                 "recording": "Recorded bags against their reference"}
+                 "recording": "Recorded bags against their reference",
+                 "navigation": "Closed-loop missions: goals truly reached when the estimator believed it had arrived"}
 
 
 def by_kind(statements: list[dict]) -> list[tuple[str, list[dict]]]:
@@ -316,6 +425,37 @@ def cell_text(fault: str, c: dict) -> str:
     return " ".join([head] + [t for t in tail if t])
 
 
+NAV_LEGEND = ("cells: goals truly reached / goals over the seeds (the success rate; colour: ≥95 % green, ≥75 % "
+              "yellow, ≥50 % orange, below red); ✗ k = k runs believed a goal reached where it was not; "
+              "⊗ k = k runs ended in a collision; the truth-driven run (steered on the true pose) is the upper bound")
+
+
+def nav_cell_text(c: dict) -> str:
+    """One navigation matrix cell as text (the same in HTML and Markdown)."""
+    if c["success_rate"] is None:
+        return "failed" if c.get("failed") else "–"
+    tail = [f"✗ {c['believed_wrongly_runs']}"] if c["believed_wrongly_runs"] else []
+    tail += [f"⊗ {c['collisions']}"] if c["collisions"] else []
+    tail += [f"{c['failed']} failed"] if c.get("failed") else []
+    return " ".join([f"{100 * c['success_rate']:.0f} % ({c['goals_reached']}/{c['goals_total']})"] + tail)
+
+
+def navigation_markdown(navigation: dict, faults: list[str]) -> list[str]:
+    lines = []
+    for s, nav in navigation.items():
+        cases = [f for f in faults if any(f in m for m in nav["cells"].values())]
+        lines += [f"### {s}: success rate, estimator × case", "", "| estimator | " + " | ".join(cases) + " |",
+                  "|" + "|".join("---" for _ in range(len(cases) + 1)) + "|"]
+        for e, m in nav["cells"].items():
+            lines.append(f"| {e} | " + " | ".join(nav_cell_text(m[f]) if f in m else "n/a" for f in cases) + " |")
+        for e in nav["skipped"]:
+            lines.append(f"| {e} | " + " | ".join("skipped" for _ in cases) + " |")
+        if nav["truth"]:
+            lines += ["", f"truth-driven: {nav_cell_text(nav['truth'])}"]
+        lines.append("")
+    return lines + ([NAV_LEGEND, ""] if navigation else [])
+
+
 def findings_markdown(findings: dict, faults: list[str]) -> list[str]:
     lines = ["## Findings", ""]
     for heading, sts in by_kind(findings["statements"]):
@@ -328,4 +468,5 @@ def findings_markdown(findings: dict, faults: list[str]) -> list[str]:
             lines.append(f"| {est} | " + " | ".join(cell_text(f, cells[f]) if f in cells else "n/a"
                                                     for f in cases) + " |")
         lines.append("")
-    return lines + ([LEGEND, ""] if any(findings["matrices"].values()) else [])
+    lines += [LEGEND, ""] if any(findings["matrices"].values()) else []
+    return lines + navigation_markdown(findings.get("navigation") or {}, faults)

@@ -29,6 +29,13 @@ Columns (online estimate):
 - end_error_m, end_error_xy_m, end_tolerance_m, end_within, end_error_smoothed_m: a recording's end-point target
   (a peer's pass criterion): distance of the last online (and smoothed) position from it, 3D and in the plane,
   the tolerance, and whether the online end is within it
+- goals_reached, goals_believed, goals_total, success_rate, final_goal_error_m, collision, nav_completed, nav_time_s,
+  nav_path_m, nav_time_ratio, nav_path_ratio: a closed-loop mission (graphfuse.metrics.navigation): goals truly
+  reached (within the tolerance when the estimator believed it had arrived), believed reached, in all; their share;
+  the true distance from the last goal at the end; whether the run ended in a collision; whether every goal was
+  believed reached; the driving time and true path length, and their ratios to the truth-driven run of the same
+  mission and seed (None when either did not complete). The truth-driven run is the row with estimator "truth"
+  and case "truth-driven" (ratios 1). Only a mission's rows have these keys (the other rows stay as they were)
 """
 from __future__ import annotations
 
@@ -77,6 +84,18 @@ NUMBER_COLUMNS = {
     "end_tolerance_m": "metrics.online.end_point.tolerance_m",
     "end_within": "metrics.online.end_point.within",
     "end_error_smoothed_m": "metrics.smoothed.end_point.error_m",
+    # closed-loop missions (a study's [mission] scenarios; graphfuse.metrics.navigation)
+    "goals_reached": "navigation.goals_reached",
+    "goals_believed": "navigation.goals_believed",
+    "goals_total": "navigation.goals_total",
+    "success_rate": "navigation.success_rate",
+    "final_goal_error_m": "navigation.final_goal_error_m",
+    "collision": "navigation.collision",
+    "nav_completed": "navigation.completed",
+    "nav_time_s": "navigation.time_s",
+    "nav_path_m": "navigation.path_length_m",
+    "nav_time_ratio": "navigation.time_ratio",
+    "nav_path_ratio": "navigation.path_ratio",
 }
 # The per-sensor columns read these (a '*' is any sensor / variable / dimension).
 SOURCE_PATHS = {
@@ -116,7 +135,8 @@ def row_from_metrics(rec: dict) -> dict:
     if row["status"] != "ok":
         row["error"] = at(rec, _SOURCE["error"]) or ""
         return row
-    row.update({k: at(rec, path) for k, path in _NUMBER.items()})
+    nav = rec.get(_NUMBER["goals_total"][0]) is not None       # a closed-loop mission's job
+    row.update({k: at(rec, path) for k, path in _NUMBER.items() if nav or path[0] != _NUMBER["goals_total"][0]})
     nis, n_tot, n_in = {}, 0, 0.0
     for sensor, s in sorted((at(rec, _SOURCE["nis"]) or {}).items()):
         n, in_band = s.get(_name("nis_n")), s.get(_name("nis_in_band"))
@@ -175,6 +195,8 @@ def build_summary(results_dir: str | Path) -> dict:
     out = {"study": st["name"], "description": st.get("description", ""), "scenarios": st["scenarios"],
            "faults": [f["name"] for f in st["faults"]], "estimators": st["estimators"], "notes": st["notes"],
            "not_applicable": st.get("not_applicable", []), "rows": rows, "recordings": st.get("recordings", [])}
+    if st.get("missions"):
+        out.update(missions=st["missions"], mission_skipped=st.get("mission_skipped", []))
     out["findings"] = build_findings(out)
     return out
 
@@ -221,6 +243,11 @@ MD_COLUMNS = [
     ("runtime s", lambda r: _f(r.get("runtime_s"), "{:.2f}")),
     ("end error m (tolerance)", lambda r: "–" if r.get("end_error_m") is None else
      f"{r['end_error_m']:.4f} ({_f(r.get('end_tolerance_m'), '{:.4f}')}, {'within' if r.get('end_within') else 'beyond'})"),
+    ("goals reached / believed / total", lambda r: "–" if r.get("goals_total") is None else
+     f"{r['goals_reached']} / {r['goals_believed']} / {r['goals_total']}" + (" collision" if r.get("collision") else "")),
+    ("final goal error m", lambda r: _f(r.get("final_goal_error_m"))),
+    ("time / path vs truth-driven", lambda r: "–" if r.get("nav_time_ratio") is None else
+     f"×{r['nav_time_ratio']:.2f} / ×{r['nav_path_ratio']:.2f}"),
 ]
 
 

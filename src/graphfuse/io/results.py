@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from graphfuse.metrics import Metrics
+from graphfuse.metrics.navigation import NavigationResult
 
 
 @dataclass
@@ -58,7 +59,8 @@ class JobChecks:
 
 @dataclass
 class JobRecord:
-    """metrics.json of one job. A failed job has status 'failed', `error` and `traceback`, and no numbers."""
+    """metrics.json of one job. A failed job has status 'failed', `error` and `traceback`, and no numbers. A
+    mission's truth-driven job has `navigation` and no `metrics` (no estimate to score)."""
     status: str = "ok"
     job: JobInfo = field(default_factory=JobInfo)
     start_ns: int | None = None
@@ -74,6 +76,9 @@ class JobRecord:
     error: str = ""
     traceback: str = ""
     job_wall_s: float | None = None
+    # a closed-loop mission job (a study's mission scenario): what the rover truly did on the estimator's belief,
+    # with the time and path ratios to the truth-driven run of the same mission and seed; None for other jobs
+    navigation: NavigationResult | None = None
 
     def to_dict(self) -> dict:
         """Plain data for metrics.json: a failed job keeps its identity and error only."""

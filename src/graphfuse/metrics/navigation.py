@@ -12,7 +12,7 @@ JSON-ready.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 from graphfuse.metrics.records import _Record
 
@@ -64,6 +64,13 @@ class NavigationResult(_Record):
         return replace(self, reference_time_s=reference.time_s, reference_path_length_m=reference.path_length_m,
                        time_ratio=ratio(self.time_s, reference.time_s),
                        path_ratio=ratio(self.path_length_m, reference.path_length_m))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "NavigationResult":
+        """The record back from its to_dict() (a saved job's metrics.json)."""
+        names = {f.name for f in fields(cls)}
+        goals = [GoalOutcome(**g) for g in d.get("goals") or []]
+        return cls(**{k: v for k, v in d.items() if k in names and k != "goals"}, goals=goals)
 
     def summary(self) -> str:
         text = (f"{self.estimator}: {self.goals_reached}/{self.goals_total} goals truly reached "

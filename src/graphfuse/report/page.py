@@ -3,7 +3,8 @@
 The page, in order: the findings (report/findings.py, from summary.json's "findings"), a table of contents, one
 section per (scenario, case) with its figures (report/figures.py: trajectories as small multiples coloured by
 error, error with +-3 sigma and NEES, innovations and NIS per fused sensor, the gyro-z bias per bias estimator,
-AMCL's particle cloud), one section per recorded bag (report/recordings.py), the full summary table, and the
+AMCL's particle cloud), one section per recorded bag (report/recordings.py), one per closed-loop mission
+(report/navigation.py: success rates over the seeds and the true paths of one seed), the full summary table, and the
 plan's notes collapsed. Plots only what the study saved: each job's log.npz and series.npz (thinned for plots)
 and metrics.json, plus summary.json.
 """
@@ -14,7 +15,7 @@ import json
 from pathlib import Path
 
 from graphfuse.atomic import atomic_write_text
-from graphfuse.findings import anchor
+from graphfuse.findings import anchor, navigation_anchor
 from graphfuse.report.findings import findings_html
 from graphfuse.report.figures import (
     JobData,
@@ -24,6 +25,7 @@ from graphfuse.report.figures import (
     fig_particle_cloud,
     fig_trajectory,
 )
+from graphfuse.report.navigation import is_mission, navigation_sections
 from graphfuse.report.recordings import is_recorded, recording_sections
 from graphfuse.summary import build_summary, table_rows
 
@@ -44,7 +46,7 @@ def _table_html(summary: dict) -> str:
     return "\n".join(out) + "</table>"
 
 
-def _contents_html(tasks: list, recordings: list[str]) -> str:
+def _contents_html(tasks: list, recordings: list[str], missions: list[str] = ()) -> str:
     """Links to every case section, one line per scenario, to each recording's section and to the full table."""
     by_scen: dict[str, list] = {}
     for _, scen, fault, seed, *_ in tasks:
@@ -58,6 +60,9 @@ def _contents_html(tasks: list, recordings: list[str]) -> str:
     if recordings:
         lines.append("<li>recordings: " + ", ".join(f"<a href='#recording-{html.escape(n)}'>{html.escape(n)}</a>"
                                                      for n in recordings) + "</li>")
+    if missions:
+        lines.append("<li>closed-loop missions: " + ", ".join(
+            f"<a href='#{html.escape(navigation_anchor(n))}'>{html.escape(n)}</a>" for n in missions) + "</li>")
     return ("<h2 id='contents'>Cases</h2><ul class='contents'>" + "".join(lines)
             + "<li><a href='#all-numbers'>all numbers (the full table)</a></li></ul>")
 
@@ -123,7 +128,8 @@ def build_report(results_dir: str | Path, progress=None, workers: int = 1) -> st
     if summary.get("findings"):
         parts.append(findings_html(summary["findings"], summary["faults"]))
     groups: dict[tuple, list[dict]] = {}
-    for r in (r for r in summary["rows"] if not is_recorded(summary, r)):    # recordings: their own sections
+    for r in (r for r in summary["rows"] if not is_recorded(summary, r) and not is_mission(summary, r)):
+        # recordings and missions: their own sections
         groups.setdefault((r["scenario"], r["fault"], r.get("seed")), []).append(r)
     tasks = [(str(results_dir), scen, fault, seed, rows, desc.get(fault, {}), summary.get("not_applicable", []),
               len({r.get("seed") for r in summary["rows"] if r["scenario"] == scen}) > 1)
@@ -148,9 +154,11 @@ def build_report(results_dir: str | Path, progress=None, workers: int = 1) -> st
             sections.append(_section(*t))
             if progress:
                 progress(i + 1, len(tasks))
-    parts.append(_contents_html(tasks, [r["name"] for r in summary.get("recordings") or []]))
+    parts.append(_contents_html(tasks, [r["name"] for r in summary.get("recordings") or []],
+                                summary.get("missions") or []))
     parts += sections
     parts += recording_sections(results_dir, summary)
+    parts += navigation_sections(results_dir, summary)
     parts += ["<h2 id='all-numbers'>All numbers</h2>", "<p class='note'>Online estimates. NEES on (x, y, yaw), "
               "honest ≈ 3; bands are per-sample two-sided 95 % chi-square bands. Grey spans on time plots: dropout "
               "windows; grey lines: kidnaps.</p>", _table_html(summary)]

@@ -58,6 +58,8 @@ from graphfuse.study.job import JOB_FILES, NS, event_windows, make_bag, run_job
 from graphfuse.study.plan import _CODE_CACHE as _CODE_CACHE
 from graphfuse.study.plan import (
     RECORDED,
+    TRUTH,
+    TRUTH_DRIVEN,
     BagJob,
     Job,
     Plan,
@@ -96,7 +98,7 @@ from graphfuse.study.spec import (
 __all__ = [
     "BagJob", "DEFAULT_STUDY", "DaskExecutor", "ESTIMATOR_SCHEMA", "EVALUATION_SCHEMA", "EstimatorSpec", "FAULT_SCHEMA",
     "FaultCase", "JOB_FILES", "Job", "LocalExecutor", "NS", "PACKAGE_DIR", "Plan", "REPO_ROOT", "RunResult",
-    "STUDY_SCHEMA", "Study", "RECORDED", "RECORDING_SCHEMA", "REFERENCE_SCHEMA", "RecordingSpec", "ReferenceSpec", "VARIANT_SCHEMA", "code_version", "event_windows", "find_default_study", "is_done",
+    "STUDY_SCHEMA", "Study", "RECORDED", "TRUTH", "TRUTH_DRIVEN", "RECORDING_SCHEMA", "REFERENCE_SCHEMA", "RecordingSpec", "ReferenceSpec", "VARIANT_SCHEMA", "code_version", "event_windows", "find_default_study", "is_done",
     "job_key", "load_estimator", "load_study", "make_bag", "named_toml", "plan_study", "read_metrics",
     "remove_stale_temporaries", "resolve_estimators", "run_job", "run_plan", "study_lock", "toml_names", "write_plan",
 ]

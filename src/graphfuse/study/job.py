@@ -80,6 +80,9 @@ def run_job(job: Job) -> dict:
     if job.recorded:
         from graphfuse.study.recorded import run_recorded_job
         return run_recorded_job(job)
+    if job.mission:
+        from graphfuse.study.navigation import run_mission_job
+        return run_mission_job(job)
     t_job = time.perf_counter()
     record = JobRecord(job=JobInfo(job.key, job.study, job.scenario, job.scenario_path, job.seed, job.fault,
                                    list(job.inject), job.estimator, job.entry, job.config_path, dict(job.options),

@@ -20,6 +20,8 @@ from graphfuse.plain import to_plain
 from graphfuse.study.spec import REPO_ROOT, EstimatorSpec, FaultCase, RecordingSpec, Study
 
 RECORDED = "recorded"           # the case folder of a recording's jobs: results/<study>/<recording>/recorded/<est>/
+TRUTH_DRIVEN = "truth-driven"   # the case folder of a mission's truth-driven run: <mission>/truth-driven/truth/
+TRUTH = "truth"                 # its estimator name (the controller steers on the true pose: the upper bound)
 
 
 # --------------------------------------------------------------------------------------------- hashing
@@ -119,6 +121,9 @@ class Job:
     key: str = ""
     reference: str = ""           # a recording's reference (ReferenceSpec as sorted JSON); "" for a scenario
     recorded: bool = False        # a recorded bag (scenario/scenario_path are the recording's name and bag)
+    mission: bool = False         # a closed-loop mission: drive_mission on the estimator's streaming form (no bag)
+    reference_dir: str = ""       # a mission job: the folder of the truth-driven job of the same mission and seed
+    reference_key: str = ""       # ... and its key
 
     @property
     def label(self) -> str:
@@ -136,6 +141,8 @@ class Plan:
     scenario_names: list[str]
     estimators: list[str]
     recordings: list[RecordingSpec] = dataclasses.field(default_factory=list)    # the ones that run
+    missions: list[str] = dataclasses.field(default_factory=list)         # the mission scenarios (closed loop)
+    mission_skipped: list[tuple[str, str]] = dataclasses.field(default_factory=list)   # (estimator, why)
 
 
 def _scenario_name(path: str) -> str:
@@ -183,13 +190,18 @@ def plan_study(study: Study, results_root: str | Path = "results") -> Plan:
     if study.scenarios and not names:
         raise GraphfuseError(f"{study.path}: no estimator to run" + (f" ({'; '.join(notes)})" if notes else ""))
     jobs, bags, na = [], {}, []
-    scen_names = []
+    scen_names, missions, mission_notes, mission_skipped = [], [], [], {}
     for sp in study.scenarios:
         sname = _scenario_name(sp)
         if sname in scen_names:
             raise ConfigError(f"{study.path}: scenarios: two scenarios are named '{sname}'")
         scen_names.append(sname)
         seeds = study.seeds or [_scenario_seed(sp)]
+        if _is_mission(sp):
+            missions.append(sname)
+            jobs += _mission_jobs(study, sp, sname, seeds, names, entries, results_dir, na, mission_notes,
+                                  mission_skipped)
+            continue
         for seed in seeds:
             bag_key = _sha(f"{_file_sha(sp)}|{seed}|{code_version()}".encode())[:12]
             bag = BagJob(sp, seed, str(results_dir / "bags" / f"{sname}-seed{seed}-{bag_key}.mcap"))
@@ -214,12 +226,86 @@ def plan_study(study: Study, results_root: str | Path = "results") -> Plan:
                     jobs.append(_with_key(job))
     for f, e in na:
         notes.append(f"case '{f}' does not apply to '{e}': it changes estimator configs and has no variant for it")
+    for e, why in mission_skipped.items():
+        notes.append(f"estimator '{e}' skipped on the missions ({', '.join(missions)}): {why}")
+    notes += mission_notes
     rec_jobs, recordings = _recording_jobs(study, results_dir, scen_names, notes)
     jobs += rec_jobs
     names = names + [j.estimator for j in rec_jobs if j.estimator not in names]
     if not jobs:
         raise GraphfuseError(f"{study.path}: nothing to run" + (f" ({'; '.join(notes)})" if notes else ""))
-    return Plan(study, results_dir, jobs, list(bags.values()), notes, na, scen_names, names, recordings)
+    return Plan(study, results_dir, jobs, list(bags.values()), notes, na, scen_names, names, recordings, missions,
+                list(mission_skipped.items()))
+
+
+def _is_mission(path: str) -> bool:
+    from graphfuse.sim import load_scenario
+    from graphfuse.sim.scenario import has_mission
+    return has_mission(load_scenario(path))
+
+
+def not_causal(spec: dict) -> str:
+    """Why a fault spec cannot be applied in closed loop ("" when it can): drive_mission refuses it."""
+    from graphfuse.sim.closed_loop import CAUSAL_FAULTS, NOT_CAUSAL
+    kind = spec.get("kind", "")
+    if kind in NOT_CAUSAL:
+        return f"{kind} is not causal ({NOT_CAUSAL[kind]})"
+    if kind not in CAUSAL_FAULTS:
+        return f"{kind} is not known to be causal (closed loop applies {', '.join(CAUSAL_FAULTS)})"
+    return ""
+
+
+def _mission_jobs(study: Study, sp: str, sname: str, seeds: list[int], names: list[str], entries: dict,
+                  results_dir: Path, na: list, notes: list[str], skipped: dict) -> list[Job]:
+    """A mission scenario: per seed one truth-driven job (the upper bound; faults do not apply to it), and per
+    case x estimator x seed one closed-loop job on the estimator's streaming form. An estimator without one is
+    skipped (`skipped`: estimator -> why), a case with a fault that is not causal does not apply (a note)."""
+    jobs = []
+    multi = len(seeds) > 1
+    streaming = []
+    for est in names:
+        spec = study.estimator_specs.get(est)
+        try:
+            has = hasattr(load_estimator(est, spec.entry if spec else ""), "stream")
+        except Exception as e:          # resolve_estimators loaded it already; be safe
+            has, why = False, f"it could not be loaded ({type(e).__name__}: {e})"
+        else:
+            why = "it has no streaming form yet (stream(static, config)); it runs once it has one"
+        if has:
+            streaming.append(est)
+        else:
+            skipped.setdefault(est, why)
+    cases = []
+    for case in study.faults:
+        refused = [r for r in (not_causal(f) for f in case.inject) if r]
+        if refused:
+            notes.append(f"case '{case.name}' does not apply to the mission '{sname}': {'; '.join(refused)}")
+            continue
+        cases.append(case)
+    evaluation = tuple(sorted(study.evaluation.items()))
+    for seed in seeds:
+        seed_dir = f"seed{seed}" if multi else ""
+        out = results_dir / sname / TRUTH_DRIVEN / TRUTH
+        truth = _with_key(Job(study.name, sname, sp, seed, TRUTH_DRIVEN, (), TRUTH, "", None, (), evaluation,
+                              str(out / seed_dir if seed_dir else out), "", mission=True))
+        jobs.append(truth)
+        for case in cases:
+            for est in streaming:
+                base = study.estimator_specs.get(est) or EstimatorSpec(est)
+                variant = case.variants.get(est)
+                if not case.inject and case.variants and variant is None:
+                    if (case.name, est) not in na:
+                        na.append((case.name, est))
+                    continue
+                config = (variant or {}).get("config") or base.config
+                options = {k: _substitute(v, sp) for k, v in
+                           {**base.options, **(variant or {}).get("options", {})}.items()}
+                out = results_dir / sname / case.name / est
+                jobs.append(_with_key(Job(study.name, sname, sp, seed, case.name, tuple(case.inject), est,
+                                          entries[est], config, tuple(sorted(options.items())), evaluation,
+                                          str(out / seed_dir if seed_dir else out), "", mission=True,
+                                          reference_dir=truth.out_dir, reference_key=truth.key)))
+    return jobs
 
 
 def reference_json(rec: RecordingSpec) -> str:
@@ -271,6 +357,8 @@ def job_key(job: Job) -> str:
     if job.recorded:
         ref = json.loads(job.reference) if job.reference else {}
         inputs.update(reference=ref, reference_tum=_file_sha(ref.get("tum")))
+    if job.mission:
+        inputs.update(closed_loop=True, reference_key=job.reference_key)
     return _sha(json.dumps(inputs, sort_keys=True, default=str).encode())[:20]
 
 
@@ -331,6 +419,7 @@ def write_plan(plan: Plan) -> None:
             "estimators": plan.estimators, "notes": plan.notes,
             "not_applicable": [list(p) for p in plan.not_applicable],
             "recordings": [_recording_json(r) for r in plan.recordings],
+            "missions": plan.missions, "mission_skipped": [list(p) for p in plan.mission_skipped],
             "jobs": [{"scenario": j.scenario, "seed": j.seed, "fault": j.fault, "estimator": j.estimator,
                       "dir": os.path.relpath(j.out_dir, plan.results_dir), "key": j.key} for j in plan.jobs]}
     atomic_write_text(plan.results_dir / "study.json", json.dumps(to_plain(data), indent=1, sort_keys=True))

@@ -12,7 +12,7 @@ from pathlib import Path
 from graphfuse.errors import GraphfuseError
 from graphfuse.study.executors import DaskExecutor, LocalExecutor
 from graphfuse.study.job import make_bag, run_job, truth_tum_path
-from graphfuse.study.plan import Plan, is_done
+from graphfuse.study.plan import TRUTH, Plan, is_done
 
 
 @dataclass
@@ -66,7 +66,7 @@ def run_plan(plan: Plan, workers: int | None = None, scheduler: str | None = Non
     remove_stale_temporaries(plan.results_dir)
     todo = [j for j in plan.jobs if force or not is_done(j)]
     res.skipped = len(plan.jobs) - len(todo)
-    needed = {j.bag_path for j in todo}
+    needed = {j.bag_path for j in todo if j.bag_path}
     bags = [b for b in plan.bags if b.bag_path in needed
             and not (Path(b.bag_path).exists() and truth_tum_path(b.bag_path).exists())]
     _prune_bags(plan)
@@ -81,13 +81,16 @@ def run_plan(plan: Plan, workers: int | None = None, scheduler: str | None = Non
             done += 1
             if progress:
                 progress(done, total)
-        for r in executor.map_unordered(run_job, todo):
-            done += 1
-            res.ran.append(r)
-            if r["status"] != "ok":
-                res.failed.append(r)
-            if progress:
-                progress(done, total)
+        # the missions' truth-driven runs first: the other mission jobs take their time and path ratios from them
+        first = [j for j in todo if j.mission and j.estimator == TRUTH]
+        for batch in (first, [j for j in todo if j not in first]):
+            for r in executor.map_unordered(run_job, batch):
+                done += 1
+                res.ran.append(r)
+                if r["status"] != "ok":
+                    res.failed.append(r)
+                if progress:
+                    progress(done, total)
     except BaseException:
         executor.stop()
         remove_stale_temporaries(plan.results_dir)
