@@ -34,6 +34,11 @@ what was found):
     target = [1.0206, 3.4292, 0.7419]      # before the estimator runs, or tum = "file.tum") and/or an end-point
     tolerance = 0.1383                     # target with its tolerance (m); frame, what: what the reference is
 
+A scenario with a [mission] table is driven closed loop (graphfuse.study.navigation): per seed one truth-driven
+job (<mission>/truth-driven/truth/, steered on the true pose: the upper bound) and per case x estimator one job on
+the estimator's streaming form, with the case's faults applied causally; an estimator without a streaming form is
+skipped with a note, a case with a fault that is not causal does not apply (a note).
+
 A case that only changes estimator configs (no `inject`) does not apply to an estimator it gives no variant for:
 that cell is reported as "n/a", never silently run as a copy of the nominal case.
 
@@ -47,7 +52,8 @@ Jobs run on a local process pool, or with `scheduler` on a Dask distributed clus
 workers must see the same file system and have graphfuse installed).
 
 The package, by role: `spec` (the study file: dataclasses, load_study, scenario and study names), `plan` (code
-version, job keys, Job / BagJob / Plan, plan_study, is_done, write_plan), `job` (run_job, make_bag), `executors`
+version, job keys, Job / BagJob / Plan, plan_study, is_done, write_plan), `job` (run_job, make_bag), `recorded` and `navigation` (the
+recorded-bag and closed-loop jobs), `executors`
 (LocalExecutor, DaskExecutor, the workers' signal handling) and `runner` (study_lock, run_plan). Every name is
 re-exported here: `graphfuse.study.X` is what callers use.
 """
