@@ -514,6 +514,12 @@ class SmootherEstimator:
     def run(self, inputs: Recording, config, extra_sources=()) -> EstimateLog:
         return run_smoother(inputs, config, self.name, extra_sources)
 
+    def no_stream(self) -> str:
+        """Why this estimator's default configuration has no streaming form ("" when it has one; see stream)."""
+        cfg = self.load_config(None)
+        return ("" if streams(cfg) else "it solves once over the whole recording" if cfg["solver"]["kind"] == "batch"
+                else "scan matching has none yet (its scans and loop closures are set up over the whole recording)")
+
     def stream(self, static: Recording, config=None, extra_sources=()):
         """A started streaming smoother (graphfuse.streaming; smoother/streaming.py): push messages, ask
         belief(t), finish(). smoother-batch has none (it solves once over the whole recording); smoother-scan
