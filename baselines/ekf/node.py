@@ -148,15 +148,6 @@ class _Slot:
     line: tuple | None = None
 
 
-def _concat(chunks: list[Topic]) -> Topic:
-    if len(chunks) == 1:
-        return chunks[0]
-    c0 = chunks[0]
-    return Topic(c0.name, c0.msgtype, np.concatenate([c.stamp for c in chunks]),
-                 np.concatenate([c.recv for c in chunks]), np.concatenate([c.frame_id for c in chunks]),
-                 {k: np.concatenate([c.data[k] for c in chunks]) for k in c0.data})
-
-
 # ------------------------------------------------------------------------------------------------------------
 # Vectorised geometry
 def _block_rotate(C: np.ndarray, Rm: np.ndarray) -> np.ndarray:
@@ -431,7 +422,7 @@ class RosFilter:
         is one chunk holding the whole topic), in the configured sensor order."""
         for ss in self._streams:
             if ss.chunks and not ss.disabled:
-                chunk = _concat(ss.chunks)
+                chunk = Topic.concat(ss.chunks)
                 ss.chunks = []
                 if len(chunk):
                     self._prepare_chunk(ss, chunk)

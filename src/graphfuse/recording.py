@@ -58,6 +58,18 @@ class Topic:
         return Topic(self.name, self.msgtype, self.stamp[idx], self.recv[idx], self.frame_id[idx],
                      {k: v[idx] for k, v in self.data.items()})
 
+    @staticmethod
+    def concat(parts: list["Topic"]) -> "Topic":
+        """One topic from consecutive row slices of it, in order (a streaming estimator's chunks, a closed-loop
+        run's intervals); empty slices add nothing, and a single slice is returned as it is."""
+        keep = [p for p in parts if len(p)] or list(parts[:1])
+        if len(keep) == 1:
+            return keep[0]
+        first = keep[0]
+        return Topic(first.name, first.msgtype, np.concatenate([p.stamp for p in keep]),
+                     np.concatenate([p.recv for p in keep]), np.concatenate([p.frame_id for p in keep]),
+                     {k: np.concatenate([p.data[k] for p in keep]) for k in first.data})
+
     def copy(self) -> "Topic":
         return Topic(self.name, self.msgtype, self.stamp.copy(), self.recv.copy(), self.frame_id.copy(),
                      {k: v.copy() for k, v in self.data.items()})

@@ -364,18 +364,8 @@ class Stepper:
         return out
 
 
-def concat_topics(parts: list[Topic]) -> Topic:
-    """One topic from its interval slices, in order."""
-    first = parts[0]
-    keep = [p for p in parts if len(p)] or [first]
-    return Topic(first.name, first.msgtype, np.concatenate([p.stamp for p in keep]),
-                 np.concatenate([p.recv for p in keep]),
-                 np.concatenate([p.frame_id for p in keep]),
-                 {k: np.concatenate([p.data[k] for p in keep]) for k in first.data})
-
-
 def recording_of(parts: dict[str, list[Topic]], static: dict[str, Topic], metadata: dict) -> Recording:
     topics = dict(static)
     for name, slices in parts.items():
-        topics[name] = concat_topics(slices)
+        topics[name] = Topic.concat(slices)
     return Recording(topics, metadata)

@@ -62,15 +62,6 @@ WHEEL_FIELDS = ("t", "twist", "cov", "vz", "vz_var", "pose", "pose_cov")
 IMU_FIELDS = ("t", "gyro", "acc")
 
 
-def _concat(chunks: list[Topic]) -> Topic:
-    if len(chunks) == 1:
-        return chunks[0]
-    c0 = chunks[0]
-    return Topic(c0.name, c0.msgtype, np.concatenate([c.stamp for c in chunks]),
-                 np.concatenate([c.recv for c in chunks]), np.concatenate([c.frame_id for c in chunks]),
-                 {k: np.concatenate([c.data[k] for c in chunks]) for k in c0.data})
-
-
 class SmootherStream:
     """start(static) / push(name, rows) / belief(t_ns) / finish() over a RoverSmoother (see the module doc)."""
 
@@ -174,7 +165,7 @@ class SmootherStream:
                 merged = self._merged.get(name)
                 n_old = getattr(merged, "_n_chunks", 0) if merged is not None else 0
                 if n_old < len(chunks):
-                    merged = _concat(([merged] if merged is not None else []) + chunks[n_old:])
+                    merged = Topic.concat(([merged] if merged is not None else []) + chunks[n_old:])
                     merged._n_chunks = len(chunks)
                     self._merged[name] = merged
                 topics[name] = merged
@@ -211,7 +202,7 @@ class SmootherStream:
             n = self._consumed.get(name, 0)
             if st is None or n >= len(chunks):
                 continue
-            one = Recording({name: _concat(chunks[n:])}, {})
+            one = Recording({name: Topic.concat(chunks[n:])}, {})
             self._consumed[name] = len(chunks)
             if st is sm.wheel:
                 self._take(st, wheel_stream(one, name, sm.cfg["wheel"], sm.t0, scratch, self._lag_median[name]),
