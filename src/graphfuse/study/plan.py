@@ -208,15 +208,10 @@ def plan_study(study: Study, results_root: str | Path = "results") -> Plan:
             bags[bag.bag_path] = bag
             for case in study.faults:
                 for est in names:
-                    base = study.estimator_specs.get(est) or EstimatorSpec(est)
-                    variant = case.variants.get(est)
-                    if not case.inject and case.variants and variant is None:
-                        if (case.name, est) not in na:
-                            na.append((case.name, est))
+                    chosen = _case_config(study, case, est, sp, na)
+                    if chosen is None:
                         continue
-                    config = (variant or {}).get("config") or base.config
-                    options = {k: _substitute(v, sp) for k, v in
-                               {**base.options, **(variant or {}).get("options", {})}.items()}
+                    config, options = chosen
                     seed_dir = "" if not study.seeds or len(seeds) == 1 else f"seed{seed}"
                     out = results_dir / sname / case.name / est
                     out = out / seed_dir if seed_dir else out
@@ -253,6 +248,20 @@ def not_causal(spec: dict) -> str:
     if kind not in CAUSAL_FAULTS:
         return f"{kind} is not known to be causal (closed loop applies {', '.join(CAUSAL_FAULTS)})"
     return ""
+
+
+def _case_config(study: Study, case, est: str, sp: str, na: list) -> tuple[str | None, dict] | None:
+    """The config file and options of estimator `est` in `case` (its variant over the study's estimator spec);
+    None when the case only changes configs and has no variant for it (recorded in `na`)."""
+    base = study.estimator_specs.get(est) or EstimatorSpec(est)
+    variant = case.variants.get(est)
+    if not case.inject and case.variants and variant is None:
+        if (case.name, est) not in na:
+            na.append((case.name, est))
+        return None
+    config = (variant or {}).get("config") or base.config
+    options = {k: _substitute(v, sp) for k, v in {**base.options, **(variant or {}).get("options", {})}.items()}
+    return config, options
 
 
 def _mission_jobs(study: Study, sp: str, sname: str, seeds: list[int], names: list[str], entries: dict,
@@ -293,15 +302,10 @@ def _mission_jobs(study: Study, sp: str, sname: str, seeds: list[int], names: li
         jobs.append(truth)
         for case in cases:
             for est in streaming:
-                base = study.estimator_specs.get(est) or EstimatorSpec(est)
-                variant = case.variants.get(est)
-                if not case.inject and case.variants and variant is None:
-                    if (case.name, est) not in na:
-                        na.append((case.name, est))
+                chosen = _case_config(study, case, est, sp, na)
+                if chosen is None:
                     continue
-                config = (variant or {}).get("config") or base.config
-                options = {k: _substitute(v, sp) for k, v in
-                           {**base.options, **(variant or {}).get("options", {})}.items()}
+                config, options = chosen
                 out = results_dir / sname / case.name / est
                 jobs.append(_with_key(Job(study.name, sname, sp, seed, case.name, tuple(case.inject), est,
                                           entries[est], config, tuple(sorted(options.items())), evaluation,
