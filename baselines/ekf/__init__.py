@@ -1,5 +1,7 @@
 """robot_localization-style EKF baseline: `ekf` (robot_localization's 15-D EKF) and `ekf+bias` (the same with
-an IMU gyro-bias state). Registered as graphfuse estimators (entry points in pyproject.toml).
+an IMU gyro-bias state); `ekf+bias-guarded` is ekf+bias with the sensor-health monitor on (graphfuse.sensor_health:
+a sensor failing its tests is quarantined, not fused, until it passes again; `guard.*` options). Registered as
+graphfuse estimators (entry points in pyproject.toml).
 
     cfg = EKF.load_config("my_ekf.yaml", static_tf=["0 0 0 0 0 0 base_link imu_link"], imu_variance_scale=10)
     log = EKF.run(recording_inputs, cfg)
@@ -14,6 +16,7 @@ from graphfuse.errors import GraphfuseError
 from graphfuse.estimate_log import EstimateLog
 from graphfuse.recording import Recording
 from graphfuse.io.rl_params import load_rl_params
+from graphfuse.sensor_health import HealthConfig
 from graphfuse.transforms import parse_static_tf
 
 CONFIGS = Path(__file__).parent / "configs"
@@ -31,13 +34,15 @@ OPTIONS = {
     "max_angular_rate": "physical limit on a fused angular rate, rad/s (> 0)",
     "max_acceleration": "physical limit on a fused linear acceleration, m/s^2 (> 0)",
     "max_gyro_bias": "ekf+bias: a gyro-bias estimate beyond this is an ERROR diagnostic, rad/s (> 0)",
+    **{f"guard.{k}": v for k, v in HealthConfig.HELP.items()},
 }
 
 
 class _Ekf:
-    def __init__(self, name: str, gyro_bias: bool):
+    def __init__(self, name: str, gyro_bias: bool, guarded: bool = False):
         self.name = name
         self.gyro_bias = gyro_bias
+        self.guarded = guarded
 
     def load_config(self, path: str | None = None, static_tf=(), **options) -> EkfConfig:
         """robot_localization's parameter YAML (None: the shipped sim_rover.yaml), static transforms as
@@ -45,7 +50,11 @@ class _Ekf:
         params = load_rl_params(DEFAULT_CONFIG if path is None else path)
         cfg = EkfConfig(params, [parse_static_tf(t) for t in static_tf], gyro_bias=self.gyro_bias,
                         discover=path is None)
+        guard = {"enabled": self.guarded}
         for key, value in options.items():
+            if key.startswith("guard."):
+                guard[key[len("guard."):]] = value
+                continue
             if key not in OPTIONS:
                 raise GraphfuseError(f"{self.name}: unknown option '{key}' (known: {', '.join(sorted(OPTIONS))})")
             if key == "record_gain":
@@ -60,6 +69,7 @@ class _Ekf:
             if isinstance(value, bool) or not math.isfinite(v) or v < 0 or (v == 0 and key != "gyro_bias_random_walk"):
                 raise GraphfuseError(f"{self.name}: option {key}: expected {OPTIONS[key]}, found {value!r}")
             setattr(cfg, key, v)
+        cfg.guard = HealthConfig.from_options(guard, self.name)
         return cfg
 
     def _filter(self, inputs: Recording, config: EkfConfig | None) -> RosFilter:
@@ -88,5 +98,6 @@ class _Ekf:
 
 EKF = _Ekf("ekf", gyro_bias=False)
 EKF_BIAS = _Ekf("ekf+bias", gyro_bias=True)
+EKF_BIAS_GUARDED = _Ekf("ekf+bias-guarded", gyro_bias=True, guarded=True)
 
-__all__ = ["EKF", "EKF_BIAS", "EkfConfig", "DEFAULT_CONFIG", "DUPLICATED_CONFIG"]
+__all__ = ["EKF", "EKF_BIAS", "EKF_BIAS_GUARDED", "EkfConfig", "DEFAULT_CONFIG", "DUPLICATED_CONFIG"]

@@ -56,6 +56,7 @@ from graphfuse.reasons import (
     STAMP_BACKWARDS,
 )
 from graphfuse.recording import CLOCK_JUMP_S, Recording, Topic
+from graphfuse.sensor_health import ALARM, QUARANTINE, READMIT, HealthConfig, SensorHealth
 from graphfuse.streaming import STATIC_TOPICS, Belief, check_push, static_part
 from graphfuse.io.rl_params import KIND_VARIABLES, STATE_NAMES, RlParams, SensorParams
 from graphfuse.topics import ROLES, resolve_topic
@@ -84,6 +85,7 @@ class EkfConfig:
     max_acceleration: float = PHYSICAL.max_acceleration  # m/s^2
     max_gyro_bias: float = PHYSICAL.max_gyro_bias        # rad/s: a bias estimate beyond it is an ERROR (not a drift)
     discover: bool = False          # no config was given: the default sensor set on the bag's own topics and frames
+    guard: HealthConfig = field(default_factory=HealthConfig)   # the sensor-health monitor (graphfuse.sensor_health)
 
 
 @dataclass
@@ -105,6 +107,7 @@ class Part:
     gravity: float = 0.0
     needs_gravity: list | None = None        # per row: its gravity comes from the state
     forced: tuple[int, ...] = ()             # state rows added by two_d_mode (z = 0 pseudo-measurements)
+    raw: list | None = None                  # per row, the sensor's raw base-frame values for the health monitor
 
     @property
     def variables(self) -> tuple[str, ...]:
@@ -231,6 +234,7 @@ class RosFilter:
         self.parts: list[Part] = []
         self._part_index: dict[str, int] = {}
         self.absent: list[str] = []          # configured sensors whose topic the bag lacks
+        self.health: SensorHealth | None = None
         self._started = False
 
     # ---------------------------------------------------------------- preparation
@@ -311,7 +315,8 @@ class RosFilter:
 
     def _make_part(self, s: SensorParams, topic: Topic, kind: str, block_rows: tuple[int, ...],
                    zb: np.ndarray, Cb: np.ndarray, ok: np.ndarray, threshold: float, suffix: str,
-                   bias_rot: np.ndarray | None = None, needs_gravity: np.ndarray | None = None, block: int = 0) -> None:
+                   bias_rot: np.ndarray | None = None, needs_gravity: np.ndarray | None = None, block: int = 0,
+                   raw: np.ndarray | None = None) -> None:
         """Select the configured rows of one 6-D (or 3-D) block, add the 2D rows, check and floor the values; the
         chunk's rows join the part (made at the sensor's first chunk: its H, e.g. the gyro-bias mounting, is the
         first message's) and its usable rows join the filter's queue."""
@@ -387,6 +392,10 @@ class RosFilter:
         part.R.extend(R)
         if part.needs_gravity is not None:
             part.needs_gravity.extend(needs_gravity.tolist() if needs_gravity is not None else [False] * len(z))
+        if raw is not None and self.health is not None:
+            if part.raw is None:
+                part.raw = []
+            part.raw.extend(raw)
         idx = np.flatnonzero(ok)
         self._new.append((k, idx + self._off, topic.stamp[idx], topic.recv[idx]))
 
@@ -450,7 +459,7 @@ class RosFilter:
             zb = np.concatenate([v, w], 1)
             Cb = _block_rotate(d["twist_covariance"], Rb)
             self._make_part(s, topic, "twist", tuple(range(6, 12)), zb, Cb, ok.copy(),
-                            s.twist_rejection_threshold, "twist", block=1)
+                            s.twist_rejection_threshold, "twist", block=1, raw=zb[:, [0, 5]])
         if s.kind == "imu":
             self._imu_parts(s, topic, tree, ok)
         ss.n_rows += len(topic)
@@ -534,8 +543,9 @@ class RosFilter:
             if len(self._ss.frames) > 1 and slot.line is None:
                 slot.line = (self._ss.first_stamp, WARN, f"{topic.name}: several frame_ids; the gyro-bias state uses "
                              f"the first one's mounting")
+            raw = np.concatenate([zb[:, 3:], np.einsum("mij,mj->mi", Rb, d["linear_acceleration"])], 1)
             self._make_part(s, topic, "twist", tuple(range(6, 12)), zb, Cb, ok.copy(), s.twist_rejection_threshold,
-                            "twist", bias_rot=Rb[0], block=1)
+                            "twist", bias_rot=Rb[0], block=1, raw=raw)
         if any(s.config[12:15]):
             acc = d["linear_acceleration"].copy()
             need = None
@@ -579,6 +589,13 @@ class RosFilter:
         firsts = [int(t.recv.min()) for n, t in static.topics.items() if n in STATIC_TOPICS and len(t)]
         self._first_recv = min(firsts) if firsts else None
         self._streams = [SensorStream(i, s) for i, s in enumerate(p.sensors)]
+        if cfg.guard.enabled:
+            # the first wheel odometry and the first IMU are the redundant pair the raw tests compare
+            topics = [s.topic for s in p.sensors]
+            wheel = next((s.topic for s in p.sensors if s.kind == "odom"), None)
+            imu = next((s.topic for s in p.sensors if s.kind == "imu"), None)
+            self.health = SensorHealth(cfg.guard, wheel, imu, [t for t in topics if t not in (wheel, imu)])
+            self._health_said = 0
         self._by_topic: dict[str, list[SensorStream]] = {}
         for ss in self._streams:
             self._by_topic.setdefault(ss.sensor.topic, []).append(ss)
@@ -700,6 +717,8 @@ class RosFilter:
         ev_cycle, ev_stamp, _, _, ev_part, ev_row = self._pending
         j, n_ev = self._j, len(ev_cycle)
         t_start, period, timeout = self._t_start, self._period, self._timeout
+        health = self.health
+        measured_ = [None if len(part.measured) == len(part.rows) else part.measured for part in parts]
         for m in range(self._m + 1, m_end + 1):
             if total and m % 500 == 0:
                 progress.tick(m, total)
@@ -710,6 +729,11 @@ class RosFilter:
                 j += 1
                 part = parts[k]
                 z, R = part.z[i], part.R[i]
+                quarantined = False
+                if health is not None:
+                    self._health_input(part, i, stamp)
+                    health.advance(stamp)
+                    quarantined = not health.admitted(part.topic)
                 if not initialized:
                     ekf.initialize(z, part.rows, R)
                     initialized, t_filter = True, stamp
@@ -727,7 +751,12 @@ class RosFilter:
                     z = z.copy()
                     Rwb = rpy_to_matrix(*ekf.x[3:6])
                     z[part.gravity_rows] -= (Rwb.T @ [0.0, 0.0, part.gravity])[part.rows[part.gravity_rows] - 12]
-                u = update(z, H_[k], R, angle_[k], thr_[k], model_[k])
+                # a quarantined sensor's innovation is still computed (threshold 0: never fused) for the monitor
+                u = update(z, H_[k], R, angle_[k], 0.0 if quarantined else thr_[k], model_[k])
+                if health is not None:
+                    mi = measured_[k]       # the monitor tests what the sensor measured (as the log's NIS)
+                    nis_m = u.nis if mi is None else float(u.y[mi] @ np.linalg.solve(u.S[np.ix_(mi, mi)], u.y[mi]))
+                    health.innovation(part.topic, stamp, nis_m, len(part.rows) if mi is None else len(mi))
                 if in_timeout:
                     in_timeout = False
                     self.diag.add(stamp, OK, "filter", f"measurements resumed ({part.name}) after a sensor timeout")
@@ -737,11 +766,14 @@ class RosFilter:
                 r[2].append(u.K if record_gain else None)
                 r[3].append(u.nis)
                 r[4].append(u.accepted)
-                if not u.accepted:
+                if not u.accepted and not quarantined:
                     why = ("innovation covariance is singular" if math.isnan(u.nis) else
                            "innovation covariance is not positive definite" if u.nis < 0 else
                            f"Mahalanobis distance {math.sqrt(u.nis):.2f} >= threshold {thr_[k]:g}")
                     self.diag.add(stamp, WARN, part.name, f"{part.topic}: measurement rejected: {why}")
+            if health is not None:
+                health.advance(tc)
+                self._health_diagnostics()
             if initialized:
                 late = tc - t_filter
                 if late >= timeout or (p.predict_to_current_time and late > 0):
@@ -783,6 +815,27 @@ class RosFilter:
         self._j = j
         self._initialized, self._t_filter, self._t_logged = initialized, t_filter, t_logged
         self._n_bad, self._bias_said, self._in_timeout = n_bad, bias_said, in_timeout
+
+    def _health_input(self, part: Part, i: int, stamp: int) -> None:
+        """The monitor's view of one processed message: raw base-frame rows for its redundancy tests."""
+        h = self.health
+        if part.raw is None:
+            h.seen(part.topic, stamp)
+        elif part.topic == h.imu:
+            raw = part.raw[i]
+            h.imu_rows(stamp, raw[:3], raw[3:])
+        elif part.topic == h.wheel:
+            raw = part.raw[i]
+            h.wheel_rows(stamp, raw[0], raw[1])
+
+    def _health_diagnostics(self) -> None:
+        """The monitor's new events as diagnostics: quarantine and alarm WARN, re-admission OK."""
+        events = self.health.events
+        for e in events[self._health_said:]:
+            level = OK if e.action == READMIT else WARN
+            what = {QUARANTINE: "not fused until it passes again", ALARM: "still fused", READMIT: "fused again"}
+            self.diag.add(e.t_ns, level, e.sensor, f"health: {e.message} ({what[e.action]})")
+        self._health_said = len(events)
 
     def belief(self, t_ns: int) -> Belief | None:
         """The filter's belief after every cycle at or before t (tc <= t): the newest state of its log, pose
@@ -907,5 +960,7 @@ class RosFilter:
                 "absent_sensors": self.absent}
         if self.notes:
             meta["notes"] = list(self.notes)
+        if self.health is not None:
+            meta["health"] = self.health.summary(int(st_t[-1]) if len(st_t) else None)
         return EstimateLog(self.name, p.world_frame, p.base_link_frame, states, table, self.diag.build(),
                            None, meta)
