@@ -87,3 +87,34 @@ def test_guard_options_are_validated_and_switch_the_monitor_on():
     from graphfuse.errors import GraphfuseError
     with pytest.raises(GraphfuseError, match="guard.window"):
         EKF_BIAS.load_config(None, **{"guard.window": 3})
+
+
+def test_guarded_smoother_drops_the_quarantined_imu_and_says_so(sts):
+    from graphfuse.smoother import GUARDED, SMOOTHER
+    nominal = run(GUARDED, sts.copy())
+    assert health_events(nominal) == []
+    assert np.array_equal(nominal.states.pose, run(SMOOTHER, sts.copy()).states.pose)
+    rec = apply_faults(sts.copy(), ["imu-sign z"])
+    log = run(GUARDED, rec)
+    ev = health_events(log)
+    assert ev[0][1:] == ("quarantine", "/imu/data", "gravity") and ev[0][0] <= 2.0
+    assert ate(log, rec) < 2 * ate(nominal, sts)
+    msgs = list(log.diagnostics.message)
+    assert any(m.startswith("imu data quarantined by the health monitor") for m in msgs)
+    assert not any(m.startswith("failure test") for m in msgs)      # no reset: the bad IMU never entered
+
+
+def test_guarded_smoother_dropout_readmission_and_streaming(sts):
+    from graphfuse.smoother import GUARDED
+    from tests.test_streaming import assert_same_log
+    rec = apply_faults(sts.copy(), ["dropout imu=12:22"])
+    # the IMU densities configured: the streamed smoother is then the batch one bitwise (smoother/streaming.py)
+    cfg = GUARDED.load_config(None, **{"imu.gyro_noise_density": 0.002, "imu.accel_noise_density": 0.02})
+    batch = registry.run_estimator(GUARDED, rec.copy(), cfg)
+    t0 = (batch.meta["health"]["t_start_ns"] - rec.start_ns) * 1e-9
+    imu = [(t + t0, a, k) for t, a, s, k in health_events(batch) if s == "/imu/data"]
+    assert [e[1:] for e in imu] == [("quarantine", "stale"), ("readmit", "all")]
+    assert 12.5 <= imu[0][0] <= 13.1 and 24.0 <= imu[1][0] <= 24.7
+    est = registry.stream_estimator(GUARDED, rec.copy(), cfg)
+    inputs, _ = rec.split_truth()
+    assert_same_log(batch, stream_recording(est, inputs, 50_000_000, started=True)[0])

@@ -11,10 +11,11 @@ stamped at or before the evaluation time (causal: the same in a batch run and a 
 - **Redundancy between raw sensors** (estimator-independent, in the base frame):
   - *gravity*: an IMU's mean specific force over `gravity_window_s` must point up the base z axis (a level or
     ramped rover reads +g cos(tilt)); a z axis that reads -g is a sign flip or an upside-down mount.
-  - *yaw-rate sign*: wheel yaw rate against gyro z over `sign_window_s` while turning (RMS >= `sign_min_rate`);
-    a correlation below `sign_correlation` is a sign disagreement. The culprit is the yaw source the IMU's
-    centripetal acceleration does not confirm (a_y = v w on a rover turning at speed v): its correlation with
-    v w_gyro and with v w_wheel. Without a clear culprit it is an alarm only.
+  - *yaw-rate sign*: wheel yaw rate against gyro z over `sign_window_s` while both turn (RMS >= `sign_min_rate`);
+    a correlation through the origin below `sign_correlation` is a sign disagreement (a wheel yaw rate the gyro
+    does not see at all, as a skidding robot's, is not). The culprit is the yaw source the IMU's centripetal
+    acceleration does not confirm (a_y = v w on a rover turning at speed v): its correlations with v w_gyro and
+    v w_wheel, beyond +-0.5. Without a clear culprit it is an alarm only.
   - *stale*: no message for `stale_s`.
 
 A sensor that fails a test that isolates it is quarantined (the estimator stops fusing it, keeps computing its
@@ -42,7 +43,7 @@ QUARANTINE, READMIT, ALARM = "quarantine", "readmit", "alarm"
 @dataclass(frozen=True)
 class HealthConfig:
     enabled: bool = False
-    step_s: float = 0.25             # s: the tests run at this period
+    step_s: float = 0.1              # s: the tests run at this period (a smoother keyframe step)
     window_s: float = 2.0            # s: windowed NIS
     alpha: float = 1e-7              # false-alarm probability of one windowed NIS test
     min_dof: int = 10                # innovation dof a window needs before its NIS is tested
@@ -135,11 +136,13 @@ def _window(t: np.ndarray, t0: int, t1: int) -> slice:
     return slice(int(np.searchsorted(t, t0, "right")), int(np.searchsorted(t, t1, "right")))
 
 
-def _corr(a: np.ndarray, b: np.ndarray) -> float:
-    sa, sb = float(np.std(a)), float(np.std(b))
-    if sa < 1e-12 or sb < 1e-12:
+def _cosine(a: np.ndarray, b: np.ndarray) -> float:
+    """sum(a b) / sqrt(sum(a^2) sum(b^2)): the correlation through the origin. A sign flip gives -1; a sensor
+    reading ~0 while the other turns gives ~0 (a mean-removed correlation would be noise there)."""
+    na, nb = float(np.sqrt(np.sum(a * a))), float(np.sqrt(np.sum(b * b)))
+    if na < 1e-12 or nb < 1e-12:
         return math.nan
-    return float(np.mean((a - a.mean()) * (b - b.mean())) / (sa * sb))
+    return float(np.sum(a * b) / (na * nb))
 
 
 class _Series:
@@ -173,8 +176,12 @@ class SensorHealth:
     innovation as it is computed (`innovation`); call `advance(t)` before deciding whether to fuse a
     measurement stamped t (`admitted`)."""
 
-    def __init__(self, cfg: HealthConfig, wheel: str | None = None, imu: str | None = None, others=()):
+    def __init__(self, cfg: HealthConfig, wheel: str | None = None, imu: str | None = None, others=(),
+                 origin_ns: int | None = None):
+        """`origin_ns`: the tests run at origin + n step_s (e.g. a smoother's keyframe times); default the first
+        message's stamp."""
         self.cfg = cfg
+        self.origin_ns = origin_ns
         self.sensors: dict[str, _Sensor] = {}
         for name, role in ((wheel, "wheel"), (imu, "imu"), *((o, "other") for o in others)):
             if name is not None and name not in self.sensors:
@@ -265,20 +272,20 @@ class SensorHealth:
         t_i = t_i[inside]
         v = np.interp(t_i, t_w, xw[ww, 0])
         w_wheel = np.interp(t_i, t_w, xw[ww, 1])
-        if float(np.sqrt(np.mean(w_wheel ** 2))) < self.cfg.sign_min_rate:
-            return None
         gz, ay = xi[wi][inside, 2], xi[wi][inside, 4]
-        c = _corr(w_wheel, gz)
+        if min(float(np.sqrt(np.mean(w_wheel ** 2))), float(np.sqrt(np.mean(gz ** 2)))) < self.cfg.sign_min_rate:
+            return None
+        c = _cosine(w_wheel, gz)
         if not math.isfinite(c) or c >= self.cfg.sign_correlation:
             return (c, self.cfg.sign_correlation, None) if math.isfinite(c) else None
         # Which yaw rate does the centripetal acceleration (a_y = v w) confirm?
-        c_gyro, c_wheel = _corr(ay, v * gz), _corr(ay, v * w_wheel)
+        c_gyro, c_wheel = _cosine(ay, v * gz), _cosine(ay, v * w_wheel)
         culprit = None
         turning_at_speed = float(np.sqrt(np.mean((v * w_wheel) ** 2))) >= self.cfg.centripetal_min
         if turning_at_speed and math.isfinite(c_gyro) and math.isfinite(c_wheel):
-            if c_gyro < -0.3 and c_wheel > 0.3:
+            if c_gyro < -0.5 and c_wheel > 0.5:
                 culprit = self.imu
-            elif c_wheel < -0.3 and c_gyro > 0.3:
+            elif c_wheel < -0.5 and c_gyro > 0.5:
                 culprit = self.wheel
         return c, self.cfg.sign_correlation, culprit or ""
 
@@ -288,7 +295,7 @@ class SensorHealth:
         if self.t_first is None:
             return
         if self._next is None:
-            self._next = self.t_first + self._step
+            self._next = (self.origin_ns if self.origin_ns is not None else self.t_first) + self._step
         while self._next <= t_ns:
             self._evaluate(self._next)
             self._next += self._step

@@ -36,6 +36,12 @@ Columns (online estimate):
   believed reached; the driving time and true path length, and their ratios to the truth-driven run of the same
   mission and seed (None when either did not complete). The truth-driven run is the row with estimator "truth"
   and case "truth-driven" (ratios 1). Only a mission's rows have these keys (the other rows stay as they were)
+- guard_detection_s, guard_detection, guard_quarantines, guard_alarms, guard_readmissions, guard_false_alarms,
+  guard_hours, guard_quarantined_max: a guarded estimator's sensor-health monitor (graphfuse.metrics.health): the
+  delay from the fault's start (the bag start for a whole-bag fault, a dropout's window start) to its first
+  quarantine or alarm, and which; the counts; on a job without a fault, its quarantines and alarms (each a false
+  alarm) and the monitored hours; the largest share of the run any sensor spent in quarantine. Only rows of
+  estimators with the monitor have these keys
 """
 from __future__ import annotations
 
@@ -91,6 +97,15 @@ NUMBER_COLUMNS = {
     "success_rate": "navigation.success_rate",
     "final_goal_error_m": "navigation.final_goal_error_m",
     "collision": "navigation.collision",
+    # a guarded estimator's sensor-health monitor (graphfuse.metrics.health); only rows that have one
+    "guard_detection_s": "health.detection_s",
+    "guard_detection": "health.detection",
+    "guard_quarantines": "health.quarantines",
+    "guard_alarms": "health.alarms",
+    "guard_readmissions": "health.readmissions",
+    "guard_false_alarms": "health.false_alarms",
+    "guard_hours": "health.hours",
+    "guard_quarantined_max": "health.quarantined_fraction_max",
     "nav_completed": "navigation.completed",
     "nav_time_s": "navigation.time_s",
     "nav_path_m": "navigation.path_length_m",
@@ -135,8 +150,9 @@ def row_from_metrics(rec: dict) -> dict:
     if row["status"] != "ok":
         row["error"] = at(rec, _SOURCE["error"]) or ""
         return row
-    nav = rec.get(_NUMBER["goals_total"][0]) is not None       # a closed-loop mission's job
-    row.update({k: at(rec, path) for k, path in _NUMBER.items() if nav or path[0] != _NUMBER["goals_total"][0]})
+    # a closed-loop mission's columns only in a mission's rows, a health monitor's only in a guarded estimator's
+    has = {root: rec.get(root) is not None for root in ("navigation", "health")}
+    row.update({k: at(rec, path) for k, path in _NUMBER.items() if has.get(path[0], True)})
     nis, n_tot, n_in = {}, 0, 0.0
     for sensor, s in sorted((at(rec, _SOURCE["nis"]) or {}).items()):
         n, in_band = s.get(_name("nis_n")), s.get(_name("nis_in_band"))
@@ -240,6 +256,10 @@ MD_COLUMNS = [
     ("gyro-z bias err mrad/s (±1σ)", lambda r: "–" if r.get("gyro_bias_error_z") is None else
      f"{1000 * r['gyro_bias_error_z']:+.2f} (±{_f(r.get('gyro_bias_sigma_z'), '{:.2f}', 1000.0)})"),
     ("resets", lambda r: "–" if r.get("resets") is None else str(r["resets"])),
+    ("health: detected after s · quarantines / alarms · most quarantined", lambda r: "–"
+     if r.get("guard_quarantines") is None else
+     f"{'–' if r.get('guard_detection_s') is None else _f(r['guard_detection_s'], '{:.2f}')} · "
+     f"{r['guard_quarantines']} / {r['guard_alarms']} · {_pct(r.get('guard_quarantined_max'))}"),
     ("runtime s", lambda r: _f(r.get("runtime_s"), "{:.2f}")),
     ("end error m (tolerance)", lambda r: "–" if r.get("end_error_m") is None else
      f"{r['end_error_m']:.4f} ({_f(r.get('end_tolerance_m'), '{:.4f}')}, {'within' if r.get('end_within') else 'beyond'})"),

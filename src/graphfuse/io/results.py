@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from graphfuse.metrics import Metrics
+from graphfuse.metrics.health import HealthResult
 from graphfuse.metrics.navigation import NavigationResult
 
 
@@ -79,6 +80,8 @@ class JobRecord:
     # a closed-loop mission job (a study's mission scenario): what the rover truly did on the estimator's belief,
     # with the time and path ratios to the truth-driven run of the same mission and seed; None for other jobs
     navigation: NavigationResult | None = None
+    # a guarded estimator's sensor-health monitor against the injected fault (graphfuse.metrics.health)
+    health: HealthResult | None = None
 
     def to_dict(self) -> dict:
         """Plain data for metrics.json: a failed job keeps its identity and error only."""

@@ -15,5 +15,6 @@ SMOOTHER = SmootherEstimator("smoother", "isam2")
 FIXED_LAG = SmootherEstimator("smoother-fixed-lag", "fixed_lag")
 BATCH = SmootherEstimator("smoother-batch", "batch")
 SCAN = SmootherEstimator("smoother-scan", "isam2", {"scan.enabled": True, "loop_closure.enabled": True})
+GUARDED = SmootherEstimator("smoother-guarded", "isam2", {"guard.enabled": True})
 
-__all__ = ["SMOOTHER", "FIXED_LAG", "BATCH", "SCAN", "RoverSmoother", "run_smoother"]
+__all__ = ["SMOOTHER", "FIXED_LAG", "BATCH", "SCAN", "GUARDED", "RoverSmoother", "run_smoother"]

@@ -6,8 +6,21 @@ YAML given directly as the config): see selection.py.
 """
 from __future__ import annotations
 
+from dataclasses import fields
+
 from graphfuse.config import B, F, I, S, V, load_toml, validate
 from graphfuse.limits import PHYSICAL
+from graphfuse.sensor_health import HealthConfig
+
+
+def _guard_schema() -> dict:
+    """The [guard] table: the sensor-health monitor's options (graphfuse.sensor_health), its defaults and help."""
+    out = {}
+    for f in fields(HealthConfig):
+        d, h = f.default, HealthConfig.HELP[f.name]
+        out[f.name] = B(d, help=h) if isinstance(d, bool) else I(d, min=1, max=10**6, help=h) if isinstance(d, int) \
+            else F(d, min=-1.0, max=1e6, help=h)
+    return out
 
 SCHEMA = {
     "sensors": {
@@ -159,6 +172,7 @@ SCHEMA = {
         "record_trajectories": B(False, help="keep the trajectory before/after each closure in meta "
                                              "(for ATE-before/after evaluation)"),
     },
+    "guard": _guard_schema(),
     "dropout": {
         "velocity_random_walk": F(1.0, min=1e-6, max=100.0,
                                   help="m/s per sqrt(s): keeps velocity determined while the IMU is missing"),
@@ -176,5 +190,6 @@ def load_smoother_config(path: str | None = None, **overrides) -> dict:
             node = node.setdefault(part, {})
         node[key] = value
     cfg = validate(doc, SCHEMA, str(path) if path else "smoother config")
+    cfg["_guard"] = HealthConfig.from_options(cfg["guard"], str(path) if path else "smoother config")
     cfg["_path"] = str(path) if path else None
     return cfg

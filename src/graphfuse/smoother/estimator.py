@@ -38,6 +38,7 @@ from graphfuse.errors import GraphfuseError
 from graphfuse.estimate_log import (ERROR, OK, WARN, DiagnosticRecorder, EstimateLog, InnovationRecorder,
                                     StateTable)
 from graphfuse.recording import Recording
+from graphfuse.sensor_health import READMIT, SensorHealth
 from graphfuse.io.rl_params import load_rl_params
 from graphfuse.smoother import factors, health
 from graphfuse.smoother.backends import BACKENDS, latency_summary
@@ -140,6 +141,9 @@ class RoverSmoother:
         self.Backend = BACKENDS[cfg["solver"]["kind"]]
         self.backend = None
         self.R_bi = self.imu.body_T_imu[:3, :3] if self.imu else np.eye(3)
+        self.health = SensorHealth(cfg["_guard"], self.odom_name if self.wheel else None,
+                                   self.imu_name if self.imu else None, origin_ns=self.stamp_ns(self.t_start)) \
+            if cfg["_guard"].enabled else None
         self._sources(inputs, tf, extra_sources)
 
     # -- set-up -----------------------------------------------------------------------------------------------
@@ -357,6 +361,8 @@ class RoverSmoother:
         """The sources' contributions to X(k-1) -> X(k)."""
         a, b = self.keyframe_time(k - 1), self.keyframe_time(k)
         s = Step(k, a, b, self.nav, self.bias, self.cov_world, self.cov_v, online=self.backend.online)
+        if self.health is not None:
+            s.quarantined = self.health_step(a, b)
         self.imu_source.step(s)
         if self.wheel_source is not None:
             self.wheel_source.step(s, self.imu_source)
@@ -369,9 +375,33 @@ class RoverSmoother:
             self.scan_source.step(s)
         for sensor, names, e, S, accepted in s.innovations:
             self.innov.add(self.stamp_ns(b), sensor, names, e, S, accepted)
+            if self.health is not None:
+                e = np.asarray(e, float)
+                self.health.innovation(sensor, self.stamp_ns(b), float(e @ np.linalg.solve(np.asarray(S), e)), e.size)
         for ts, level, src, msg in s.diagnostics:
             self.diagnose(ts, level, src, msg)
         return s
+
+    def health_step(self, a: float, b: float) -> frozenset:
+        """The monitor fed the raw samples stamped in (a, b] (base frame) and run to b: the sensors it keeps out
+        of this keyframe step, its new events said as diagnostics."""
+        h, n_said = self.health, len(self.health.events)
+        if self.wheel is not None:
+            lo, hi = np.searchsorted(self.wheel.t, (a, b), side="right")
+            if hi > lo:
+                h.wheel_rows(self.stamp_ns(0.0) + np.round(self.wheel.t[lo:hi] * 1e9).astype(np.int64),
+                             self.wheel.twist[lo:hi, 0], self.wheel.twist[lo:hi, 2])
+        if self.imu is not None:
+            lo, hi = np.searchsorted(self.imu.t, (a, b), side="right")
+            if hi > lo:
+                h.imu_rows(self.stamp_ns(0.0) + np.round(self.imu.t[lo:hi] * 1e9).astype(np.int64),
+                           self.imu.gyro[lo:hi] @ self.R_bi.T, self.imu.acc[lo:hi] @ self.R_bi.T)
+        h.advance(self.stamp_ns(b))
+        for e in h.events[n_said:]:
+            what = {READMIT: "fused again"}.get(e.action, "still fused" if e.action == "alarm" else
+                                                "not fused until it passes again")
+            self.dlog.add(e.t_ns, OK if e.action == READMIT else WARN, e.sensor, f"health: {e.message} ({what})")
+        return frozenset(n for n in h.sensors if not h.admitted(n))
 
     def solve(self, s: Step) -> None:
         """Add the step to the backend and check the result; reset on failure."""
@@ -450,6 +480,8 @@ class RoverSmoother:
                 "imu_steps_rejected": self.imu_source.rejections, "batch_keyframes_failing": len(failing),
                 "standstills": self.standstill.count,
                 "orientation_factors": self.orientation.used if self.orientation else 0}
+        if self.health is not None:
+            meta["health"] = self.health.summary(self.stamp_ns(self.keyframe_time(self.n_kf - 1)))
         if self.scan_source is not None and self.scan_source.stats["factors"] == 0:
             self.dlog.add(self.t0, WARN, self.scans.name, f"{self.scans.name} gave no scan factor: "
                           f"{self.scans.n_missing} keyframes had no scan within {self.scans.max_offset * 1e3:.0f} ms, "

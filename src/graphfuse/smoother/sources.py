@@ -46,6 +46,7 @@ class Step:
     wheel: tuple | None = None            # (delta, P, cov6) of the wheel increment when fused
     still: bool = False
     imu_rejected: bool = False
+    quarantined: frozenset = frozenset()  # sensors (topics) the health monitor keeps out of this step
     innovations: list = field(default_factory=list)   # (sensor, variables, e, S)
     diagnostics: DiagnosticRecorder = field(default_factory=DiagnosticRecorder)   # t in s; the estimator stamps them
 
@@ -83,7 +84,9 @@ class ImuPreintegration:
         self.rejections = 0
 
     def step(self, s: Step) -> None:
-        samples, covered = imu_samples(self.imu, s.a, s.b, self.cfg["imu"]["timeout"]) if self.imu else ([], 0.0)
+        out = self.topic in s.quarantined
+        samples, covered = imu_samples(self.imu, s.a, s.b, self.cfg["imu"]["timeout"]) if self.imu and not out \
+            else ([], 0.0)
         ok = covered >= COVERED * s.dt
         if ok:
             pim = gtsam.PreintegratedCombinedMeasurements(self.params, s.bias_prev)
@@ -99,7 +102,8 @@ class ImuPreintegration:
         if self.topic is not None:
             if self.was_ok and not ok and not s.imu_rejected:
                 self.gap_start = s.a
-                s.diagnostics.add(s.a, WARN, self.topic, f"imu data missing from t={s.a:.2f} s: wheel factors alone")
+                why = "quarantined by the health monitor" if out else "missing"
+                s.diagnostics.add(s.a, WARN, self.topic, f"imu data {why} from t={s.a:.2f} s: wheel factors alone")
             elif ok and not self.was_ok and self.gap_start is not None:
                 s.diagnostics.add(s.b, OK, self.topic, f"imu data back after {s.b - self.gap_start:.2f} s: bias "
                                                            f"re-estimated from here")
@@ -179,7 +183,8 @@ class WheelOdometry:
             yaw_rate = (wrap_angle(s.pred.pose().rotation().yaw() - s.nav_prev.pose().rotation().yaw()) / s.dt
                         if s.pred is not None else 0.0)
         delta, P, covered = integrate_twist(self.w, s.a, s.b, timeout, yaw_rate)
-        ok = covered >= COVERED * s.dt and any(self.fused.values())
+        out = self.topic in s.quarantined
+        ok = covered >= COVERED * s.dt and any(self.fused.values()) and not out
         if ok:
             if not self.fused["vx"]:
                 delta[0] = 0.0
@@ -198,11 +203,12 @@ class WheelOdometry:
                 self._innovation(s, wf, cov6, imu)
             if s.pred is None:
                 s.pose_guess = s.nav_prev.pose().compose(wf.measured())
-        if self.sel.pose:
+        if self.sel.pose and not out:
             self._pose_increment(s, P if ok else None)
         if self.was_ok and not ok and self.topic:
             self.gap_start = s.a
-            s.diagnostics.add(s.a, WARN, self.topic, f"wheel data missing from t={s.a:.2f} s: IMU factors alone")
+            why = "quarantined by the health monitor" if out else "missing"
+            s.diagnostics.add(s.a, WARN, self.topic, f"wheel data {why} from t={s.a:.2f} s: IMU factors alone")
         elif ok and not self.was_ok and self.gap_start is not None:
             s.diagnostics.add(s.b, OK, self.topic, f"wheel data back after {s.b - self.gap_start:.2f} s")
             self.gap_start = None
@@ -315,7 +321,7 @@ class ImuOrientation:
         return R
 
     def step(self, s: Step) -> None:
-        m = self.base_orientation(s.b)
+        m = self.base_orientation(s.b) if self.topic not in s.quarantined else None
         if m is None:
             self.say(s, WARN, self.topic, "none", f"no IMU orientation at t={s.b:.2f} s (messages missing or "
                                                    f"without orientation): no orientation factor")

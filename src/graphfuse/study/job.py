@@ -107,8 +107,14 @@ def run_job(job: Job) -> dict:
         windows = event_windows(applied, truth.metadata.get("kidnap") or [], start_ns)
         opts = EvaluationOptions(**dict(job.evaluation), dropouts=windows)
         m = evaluate(log, truth, opts, inputs)
+        health = None
+        if log.meta.get("health"):
+            from graphfuse.metrics.health import health_result
+            # a whole-bag fault starts with the bag; a dropout at its window
+            health = health_result(log.meta["health"], start_ns, (windows[0][0] if windows else start_ns)
+                                   if applied else None)
         record = dataclasses.replace(
-            record, status="ok", start_ns=int(start_ns), end_ns=int(rec.end_ns), faults_applied=applied,
+            record, status="ok", start_ns=int(start_ns), end_ns=int(rec.end_ns), faults_applied=applied, health=health,
             fault_windows_s=[[(a - start_ns) / NS, (b - start_ns) / NS] for a, b in windows], runtime_s=runtime,
             check=JobChecks(_check_summary(check_input), _check_summary(check_faulted)),
             diagnostics=_diagnostic_counts(log), resets=log.meta.get("resets"),
