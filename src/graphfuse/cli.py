@@ -18,6 +18,7 @@ COMMANDS = [
     "graphfuse.commands.compare",
     "graphfuse.commands.evaluate",
     "graphfuse.commands.fault",
+    "graphfuse.commands.repair",
     "graphfuse.commands.check",
     "graphfuse.commands.run",
     "graphfuse.commands.report",

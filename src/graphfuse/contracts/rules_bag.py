@@ -20,13 +20,15 @@ def check_unused(ctx: _Context) -> None:
         ctx.report.add("warn", line.split(" ", 1)[0], "unused", f"not read: {line}")
 
 
-@rule("faults", ("faults",), "the faults graphfuse injected into this bag, as its metadata records them")
+@rule("faults", ("faults", "repairs"), "the faults graphfuse injected into this bag and the repairs `graphfuse "
+      "repair` made to it, as its metadata records them")
 def report_faults(ctx: _Context) -> None:
-    faults = ctx.rec.metadata.get("faults") or []
-    if faults:
-        ctx.report.add("ok", "", "faults", f"bag carries {len(faults)} injected fault(s): "
-                       + "; ".join(str(f.get("kind")) + (" " + str(f["topic"]) if f.get("topic") else "")
-                                   for f in faults), faults=faults)
+    for key, what in (("faults", "injected fault(s)"), ("repairs", "repair(s) by graphfuse repair")):
+        items = ctx.rec.metadata.get(key) or []
+        if items:
+            ctx.report.add("ok", "", key, f"bag carries {len(items)} {what}: "
+                           + "; ".join(str(f.get("kind")) + (" " + str(f["topic"]) if f.get("topic") else "")
+                                       for f in items), **{key: items})
 
 
 @rule("inputs", ("no-topics",), "whether the bag has any readable input topic at all (else the check ends here)",
