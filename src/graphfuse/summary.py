@@ -112,6 +112,7 @@ SOURCE_PATHS = {
     "finding_code": "check.faulted.findings.0.code",
     "scenario": "job.scenario", "fault": "job.fault", "estimator": "job.estimator", "seed": "job.seed",
     "key": "job.key", "status": "status", "error": "error",
+    "repairs": "repairs", "repair_refusals": "repair_refusals",
 }
 
 
@@ -166,7 +167,19 @@ def row_from_metrics(rec: dict) -> dict:
             yaw[sensor] = v
     row["innovation_rho1_yaw"] = yaw
     row["check_codes"] = sorted({f[_name("finding_code")] for f in at(rec, _SOURCE["findings"]) or []})
+    fixed, refused = at(rec, _SOURCE["repairs"]), at(rec, _SOURCE["repair_refusals"])
+    if fixed or refused:        # a repair = true case only: every other row keeps its columns
+        row["repairs"] = [repair_label(c) for c in fixed or []]
+        row["repair_refused"] = [f"{r.get('kind')} {r.get('topic')}: {r.get('reason')}" for r in refused or []]
     return row
+
+
+def repair_label(c: dict) -> str:
+    """One correction in a few words, e.g. "time-offset /imu/data -96.6 ms", "imu-sign /imu/data z"."""
+    p = c.get("params") or {}
+    what = (f"{p['offset'] * 1e3:+.1f} ms" if "offset" in p else p.get("axis") or
+            (f"{p['removed']} removed" if "removed" in p else ""))
+    return " ".join(str(x) for x in (c.get("kind"), c.get("topic"), what) if x)
 
 
 def load_study_json(results_dir: Path) -> dict:

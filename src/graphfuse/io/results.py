@@ -34,6 +34,7 @@ class JobInfo:
     options: dict[str, Any] = field(default_factory=dict)
     code_version: str = ""
     reference: dict[str, Any] = field(default_factory=dict)     # a recording's reference (ReferenceSpec)
+    repair: bool = False          # the bag was repaired after the injection (graphfuse.repair)
 
 
 @dataclass
@@ -79,6 +80,10 @@ class JobRecord:
     # a closed-loop mission job (a study's mission scenario): what the rover truly did on the estimator's belief,
     # with the time and path ratios to the truth-driven run of the same mission and seed; None for other jobs
     navigation: NavigationResult | None = None
+    # a case with repair = true: the corrections graphfuse.repair made after the injection, and what it refused
+    # (each {kind, topic, params, evidence} / {kind, topic, reason, evidence}); empty for other jobs
+    repairs: list[dict[str, Any]] = field(default_factory=list)
+    repair_refusals: list[dict[str, Any]] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         """Plain data for metrics.json: a failed job keeps its identity and error only."""

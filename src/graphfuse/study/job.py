@@ -86,7 +86,7 @@ def run_job(job: Job) -> dict:
     t_job = time.perf_counter()
     record = JobRecord(job=JobInfo(job.key, job.study, job.scenario, job.scenario_path, job.seed, job.fault,
                                    list(job.inject), job.estimator, job.entry, job.config_path, dict(job.options),
-                                   code_version(job.entry)))
+                                   code_version(job.entry), repair=job.repair))
     log: EstimateLog | None = None
     try:
         rec = read_bag(job.bag_path)
@@ -96,7 +96,15 @@ def run_job(job: Job) -> dict:
         est = load_estimator(job.estimator, job.entry)
         cfg = est.load_config(job.config_path, **dict(job.options))
         rl = getattr(cfg, "params", None)
-        check_faulted = check_recording(faulted, rl if isinstance(rl, RlParams) else None)
+        rl = rl if isinstance(rl, RlParams) else None
+        check_faulted = check_recording(faulted, rl)
+        repairs, refusals = [], []
+        if job.repair:
+            from graphfuse.repair import repair_recording
+            fixed = repair_recording(faulted, check_faulted, rl_params=rl)
+            faulted = fixed.recording      # what the estimator sees; check.faulted keeps the faults' signature
+            repairs = [c.to_dict() | {"message": c.message} for c in fixed.corrections]
+            refusals = [r.to_dict() for r in fixed.refusals]
         inputs, truth = faulted.split_truth()      # truth for the evaluation only
         chatter = io.StringIO()       # an estimator's prints go to the record, not over the progress bar
         with contextlib.redirect_stdout(chatter), contextlib.redirect_stderr(chatter):
@@ -112,7 +120,7 @@ def run_job(job: Job) -> dict:
             fault_windows_s=[[(a - start_ns) / NS, (b - start_ns) / NS] for a, b in windows], runtime_s=runtime,
             check=JobChecks(_check_summary(check_input), _check_summary(check_faulted)),
             diagnostics=_diagnostic_counts(log), resets=log.meta.get("resets"),
-            estimator_output=chatter.getvalue()[-4000:], metrics=m)
+            estimator_output=chatter.getvalue()[-4000:], metrics=m, repairs=repairs, repair_refusals=refusals)
         series = _series_arrays(m, truth, opts)
     except Exception as e:        # a failing estimator is a result to report, not a crash of the study
         record, series = failed(record, e), None

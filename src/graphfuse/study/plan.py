@@ -124,6 +124,7 @@ class Job:
     mission: bool = False         # a closed-loop mission: drive_mission on the estimator's streaming form (no bag)
     reference_dir: str = ""       # a mission job: the folder of the truth-driven job of the same mission and seed
     reference_key: str = ""       # ... and its key
+    repair: bool = False          # the case repairs the bag after injecting its faults (graphfuse.repair)
 
     @property
     def label(self) -> str:
@@ -217,7 +218,7 @@ def plan_study(study: Study, results_root: str | Path = "results") -> Plan:
                     out = out / seed_dir if seed_dir else out
                     job = Job(study.name, sname, sp, seed, case.name, tuple(case.inject), est, entries[est], config,
                               tuple(sorted(options.items())), tuple(sorted(study.evaluation.items())), str(out),
-                              bag.bag_path)
+                              bag.bag_path, repair=case.repair)
                     jobs.append(_with_key(job))
     for f, e in na:
         notes.append(f"case '{f}' does not apply to '{e}': it changes estimator configs and has no variant for it")
@@ -289,6 +290,8 @@ def _mission_jobs(study: Study, sp: str, sname: str, seeds: list[int], names: li
     cases = []
     for case in study.faults:
         refused = [r for r in (not_causal(f) for f in case.inject) if r]
+        if case.repair:
+            refused.append("repair = true needs the whole recorded bag (not causal)")
         if refused:
             notes.append(f"case '{case.name}' does not apply to the mission '{sname}': {'; '.join(refused)}")
             continue
@@ -365,6 +368,8 @@ def job_key(job: Job) -> str:
         inputs.update(reference=ref, reference_tum=_file_sha(ref.get("tum")))
     if job.mission:
         inputs.update(closed_loop=True, reference_key=job.reference_key)
+    if job.repair:
+        inputs.update(repair=True)      # the corrections follow from the bag, the faults and the code (all keyed)
     return _sha(json.dumps(inputs, sort_keys=True, default=str).encode())[:20]
 
 
@@ -396,6 +401,8 @@ def _display_path(path: str) -> str:
 
 def _fault_json(f: FaultCase) -> dict:
     d = asdict(f)
+    if not d.get("repair"):
+        d.pop("repair", None)           # as before repairs existed: an unrepaired case's study.json is unchanged
     for v in d["variants"].values():
         if v.get("config"):
             v["config"] = _display_path(v["config"])

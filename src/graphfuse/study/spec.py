@@ -22,7 +22,7 @@ STUDY_SCHEMA = {
 }
 ESTIMATOR_SCHEMA = {"config": S(""), "options": None, "entry": S("")}   # options: free table, checked below
 VARIANT_SCHEMA = {"config": S(""), "options": None}
-FAULT_SCHEMA = {"name": S(), "description": S(""), "inject": L([]), "estimator": None}
+FAULT_SCHEMA = {"name": S(), "description": S(""), "inject": L([]), "repair": B(False), "estimator": None}
 EVALUATION_SCHEMA = {
     "max_gap_s": F(0.5, min=1e-6), "align_se2": B(True), "rpe_delta_m": F(1.0, min=1e-6),
     "confidence": F(0.95, min=0.5, max=0.9999), "whiteness_lags": I(10, min=1, max=1000),
@@ -51,6 +51,7 @@ class FaultCase:
     description: str = ""
     inject: list = field(default_factory=list)       # canonical fault spec dicts
     variants: dict = field(default_factory=dict)     # estimator -> {"config": path|None, "options": {...}}
+    repair: bool = False     # after the injection, `graphfuse.repair.repair_recording` corrects what it can
 
 
 @dataclass
@@ -204,7 +205,7 @@ def load_study(path: str | Path) -> Study:
             cfg = validate({k: x for k, x in var.items() if k != "options"}, {"config": S("")}, w)["config"]
             variants[est] = {"config": _rel_path(base, cfg, f"{w}.config") if cfg else None,
                              "options": _options(var.get("options"), f"{w}.options")}
-        faults.append(FaultCase(name, f["description"], inject, variants))
+        faults.append(FaultCase(name, f["description"], inject, variants, bool(f["repair"])))
     evaluation = validate(doc.get("evaluation", {}), EVALUATION_SCHEMA, _where(path, "evaluation"))
     return Study(top["name"], str(path), top["description"], scenarios, seeds, names, specs, faults, evaluation,
                  top["workers"], recordings)
