@@ -35,6 +35,7 @@ class JobInfo:
     options: dict[str, Any] = field(default_factory=dict)
     code_version: str = ""
     reference: dict[str, Any] = field(default_factory=dict)     # a recording's reference (ReferenceSpec)
+    repair: bool = False          # the bag was repaired after the injection (graphfuse.repair)
 
 
 @dataclass
@@ -82,6 +83,10 @@ class JobRecord:
     navigation: NavigationResult | None = None
     # a guarded estimator's sensor-health monitor against the injected fault (graphfuse.metrics.health)
     health: HealthResult | None = None
+    # a case with repair = true: the corrections graphfuse.repair made after the injection, and what it refused
+    # (each {kind, topic, params, evidence} / {kind, topic, reason, evidence}); empty for other jobs
+    repairs: list[dict[str, Any]] = field(default_factory=list)
+    repair_refusals: list[dict[str, Any]] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         """Plain data for metrics.json: a failed job keeps its identity and error only."""
