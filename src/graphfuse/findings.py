@@ -104,6 +104,8 @@ def build_findings(summary: dict) -> dict:
                   + _bias_statements(by, scenarios, estimators) + _heading_statements(by, scenarios, estimators)
                   + _dropout_statements(by, scenarios, estimators) + _smoothness_statements(by, scenarios, estimators)
                   + _recording_statements(summary, ok))
+    from graphfuse.findings_faults import fault_aware_statements     # it reads this module's helpers
+    statements += fault_aware_statements(ok, scenarios, faults, estimators)
     out = {"thresholds": dict(THRESHOLDS), "nees_band": list(chi2_band(3, 1, THRESHOLDS["confidence"])),
            "matrices": matrices, "statements": statements}
     if missions:
@@ -397,6 +399,8 @@ KIND_HEADINGS = {"fault": "Which faults hurt which estimator, and did its innova
                  "consistency": "Was the uncertainty honest (nominal data)",
                  "bias": "Gyro-bias recovery (nominal data)", "heading": "Heading drift (nominal data)",
                  "dropout": "Recovery after the IMU dropout", "smoothness": "Smoothness: a 10x weaker IMU (R x10)",
+                 "guard": "Guarded estimators: the sensor-health monitor over every seed",
+                 "repair": "Repaired bags (graphfuse repair) against nominal, over every seed",
                  "recording": "Recorded bags against their reference",
                  "navigation": "Closed-loop missions: goals truly reached when the estimator believed it had arrived"}
 

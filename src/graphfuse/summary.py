@@ -106,6 +106,7 @@ NUMBER_COLUMNS = {
     "guard_false_alarms": "health.false_alarms",
     "guard_hours": "health.hours",
     "guard_quarantined_max": "health.quarantined_fraction_max",
+    "guard_config": "health.config",
     "nav_completed": "navigation.completed",
     "nav_time_s": "navigation.time_s",
     "nav_path_m": "navigation.path_length_m",

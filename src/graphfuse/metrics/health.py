@@ -26,6 +26,7 @@ class HealthResult:
     quarantined_fraction: dict[str, float] = field(default_factory=dict)   # per sensor, of the monitor's span
     quarantined_fraction_max: float = 0.0
     events: list[dict] = field(default_factory=list)   # t_s from the bag start, action, sensor, test, statistic, bound
+    config: dict = field(default_factory=dict)         # the monitor's windows and bounds (HealthConfig)
 
 
 def health_result(meta: dict, bag_start_ns: int, fault_start_ns: int | None) -> HealthResult:
@@ -33,7 +34,7 @@ def health_result(meta: dict, bag_start_ns: int, fault_start_ns: int | None) -> 
     t0, t1 = meta.get("t_start_ns"), meta.get("t_end_ns")
     span = (t1 - t0) / NS if t0 is not None and t1 is not None and t1 > t0 else 0.0
     ev = meta.get("events") or []
-    out = HealthResult(hours=span / 3600.0, faulted=fault_start_ns is not None)
+    out = HealthResult(hours=span / 3600.0, faulted=fault_start_ns is not None, config=dict(meta.get("config") or {}))
     out.quarantines = sum(e["action"] == "quarantine" for e in ev)
     out.alarms = sum(e["action"] == "alarm" for e in ev)
     out.readmissions = sum(e["action"] == "readmit" for e in ev)
