@@ -822,11 +822,10 @@ class RosFilter:
         if part.raw is None:
             h.seen(part.topic, stamp)
         elif part.topic == h.imu:
-            raw = part.raw[i]
-            h.imu_rows(stamp, raw[:3], raw[3:])
+            h.imu_row(stamp, part.raw[i])
         elif part.topic == h.wheel:
             raw = part.raw[i]
-            h.wheel_rows(stamp, raw[0], raw[1])
+            h.wheel_row(stamp, raw[0], raw[1])
 
     def _health_diagnostics(self) -> None:
         """The monitor's new events as diagnostics: quarantine and alarm WARN, re-admission OK."""

@@ -150,6 +150,7 @@ class _Series:
 
     def __init__(self, width: int, keep_ns: int):
         self.t, self.x, self.width, self.keep_ns = [], [], width, keep_ns
+        self.rows_t, self.rows_x = [], []       # single rows (a filter's messages one by one), batched on read
         self._cache = None
 
     def add(self, t_ns: np.ndarray, x: np.ndarray) -> None:
@@ -158,8 +159,17 @@ class _Series:
             self.x.append(np.asarray(x, float).reshape(len(t_ns), self.width))
             self._cache = None
 
+    def add_row(self, t_ns: int, x) -> None:
+        self.rows_t.append(int(t_ns))
+        self.rows_x.append(x)
+        self._cache = None
+
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         if self._cache is None:
+            if self.rows_t:
+                self.t.append(np.array(self.rows_t, np.int64))
+                self.x.append(np.array(self.rows_x, float).reshape(len(self.rows_t), self.width))
+                self.rows_t, self.rows_x = [], []
             if not self.t:
                 self._cache = (np.zeros(0, np.int64), np.zeros((0, self.width)))
             else:
@@ -217,6 +227,24 @@ class SensorHealth:
         t_ns = np.atleast_1d(t_ns)
         self._seen(self.imu, t_ns)
         self._imu.add(t_ns, np.column_stack([np.atleast_2d(gyro), np.atleast_2d(specific_force)]))
+
+    def wheel_row(self, t_ns: int, v_forward: float, yaw_rate: float) -> None:
+        """One wheel odometry message (wheel_rows for one row, without the array overhead)."""
+        self._seen_one(self.wheel, t_ns)
+        self._wheel.add_row(t_ns, (v_forward, yaw_rate))
+
+    def imu_row(self, t_ns: int, gyro_and_force) -> None:
+        """One IMU message: its six values, gyro then specific force, in the base frame."""
+        self._seen_one(self.imu, t_ns)
+        self._imu.add_row(t_ns, gyro_and_force)
+
+    def _seen_one(self, name: str | None, t_ns: int) -> None:
+        s = self.sensors.get(name)
+        if s is not None:
+            t_ns = int(t_ns)
+            s.last_ns = t_ns if s.last_ns is None or t_ns > s.last_ns else s.last_ns
+            if self.t_first is None or t_ns < self.t_first:
+                self.t_first = t_ns
 
     def seen(self, sensor: str, t_ns: int) -> None:
         """A message of a sensor without raw tests (for the stale test)."""
