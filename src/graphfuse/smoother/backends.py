@@ -25,8 +25,14 @@ def isam2_params(cfg: dict) -> gtsam.ISAM2Params:
     s = cfg["solver"]
     p = gtsam.ISAM2Params()
     p.setFactorization("QR")            # Cholesky refuses the weakly excited bias directions (notes)
-    p.setRelinearizeThreshold(s["relinearize_threshold"])
+    if cfg.get("time_offset", {}).get("enabled"):
+        from graphfuse.smoother.time_offset import threshold_map
+        p.setRelinearizeThreshold(threshold_map(cfg))      # td's own threshold, in seconds
+    else:
+        p.setRelinearizeThreshold(s["relinearize_threshold"])
     p.relinearizeSkip = s["relinearize_skip"]
+    if cfg.get("time_offset", {}).get("enabled"):
+        p.relinearizeSkip = min(s["relinearize_skip"], cfg["time_offset"]["relinearize_skip"])
     return p
 
 
@@ -69,6 +75,9 @@ class Isam2Backend:
     def bias(self, k):
         return self._timed(self.isam.calculateEstimateConstantBias, B(k))
 
+    def vector(self, key):
+        return self._timed(self.isam.calculateEstimateVector, key)
+
     def marginal(self, key):
         return self._timed(self.isam.marginalCovariance, key)
 
@@ -96,6 +105,7 @@ class FixedLagBackend(Isam2Backend):
         t = time.perf_counter()
         self._timed(self.isam.update, graph, values, stamps, list(remove))
         self.update_s.append(time.perf_counter() - t)
+        new_indices = list(self.isam.getISAM2Result().getNewFactorsIndices())
         # One estimate of the whole (bounded) window per update: the typed single-key getters of the
         # fixed-lag smoother recompute it on every call.
         self.est = self._timed(self.isam.calculateEstimate)
@@ -110,7 +120,7 @@ class FixedLagBackend(Isam2Backend):
             self.leaving[k] = (self.pose(k), self.velocity(k), self.bias(k), self.marginal(X(k)), self.marginal(B(k)))
             del self.stamps[k]
             self.next_out += 1
-        return []
+        return new_indices
 
     def refine(self, n: int) -> None:
         pass
@@ -126,6 +136,9 @@ class FixedLagBackend(Isam2Backend):
 
     def bias(self, k):
         return self.est.atConstantBias(B(k))
+
+    def vector(self, key):
+        return self.est.atVector(key)
 
     def smoothed(self, k1: int) -> list[tuple]:
         out = [self.leaving[k] for k in range(self.k0, min(self.next_out, k1))]
@@ -168,8 +181,13 @@ class BatchBackend:
     def bias(self, k):
         return self.values.atConstantBias(B(k))
 
+    def vector(self, key):
+        sol = getattr(self, "solution", None)
+        return (sol if sol is not None else self.values).atVector(key)
+
     def marginal(self, key):
-        return None
+        marg = getattr(self, "solution_marginals", None)     # after smoothed(): e.g. the time offset's
+        return marg.marginalCovariance(key) if marg is not None else None
 
     def smoothed(self, k1: int) -> list[tuple]:
         t = time.perf_counter()
@@ -183,6 +201,7 @@ class BatchBackend:
         marg.update(self.graph, result)
         out = [(result.atPose3(X(k)), result.atVector(V(k)), result.atConstantBias(B(k)),
                 marg.marginalCovariance(X(k)), marg.marginalCovariance(B(k))) for k in range(self.k0, k1)]
+        self.solution, self.solution_marginals = result, marg
         self.gtsam_s += time.perf_counter() - t
         return out
 

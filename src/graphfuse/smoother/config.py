@@ -159,6 +159,25 @@ SCHEMA = {
         "record_trajectories": B(False, help="keep the trajectory before/after each closure in meta "
                                              "(for ATE-before/after evaluation)"),
     },
+    "time_offset": {
+        "enabled": B(False, help="estimate the IMU-to-odometry time offset td online, one scalar state in the graph "
+                                 "(smoother/time_offset.py); td > 0: IMU stamps late relative to the odometry"),
+        "prior_sigma": F(0.1, min=1e-6, max=10.0, help="s: prior on td around 0 (after a reset: around the last "
+                                                       "estimate)"),
+        "max": F(0.5, min=1e-3, max=10.0, help="s: |td| beyond it is reported (WARN): the first-order model "
+                                               "(twist over one keyframe interval) no longer holds"),
+        "relinearize_threshold": F(0.002, min=1e-6, max=1.0, help="s: iSAM2 relinearizes td when it moved by more "
+                                                                   "(every wheel factor holds td: keep it coarse)"),
+        "pose_relinearize_threshold": F(3e-4, min=1e-7, max=10.0, help="rad (and 10x in m): iSAM2 relinearizes "
+                                        "a pose that moved by more, while td is estimated (td's Jacobian is the "
+                                        "poses' twist: at the initial guess it biases td)"),
+        "relinearize_skip": I(1, min=1, max=1000, help="iSAM2 relinearization check every N updates while td is "
+                                                       "estimated (the smaller of this and solver.relinearize_skip)"),
+        "settle_sigma": F(0.005, min=1e-6, max=1.0, help="s: td's marginal sigma below which it counts as settled "
+                                                          "(an OK diagnostic, once)"),
+        "output_clock": S("odom", choices=("odom", "imu"), help="clock of the logged poses: odom shifts each "
+                          "keyframe by td onto the odometry's clock; imu logs the states as estimated"),
+    },
     "dropout": {
         "velocity_random_walk": F(1.0, min=1e-6, max=100.0,
                                   help="m/s per sqrt(s): keeps velocity determined while the IMU is missing"),

@@ -47,6 +47,7 @@ from graphfuse.smoother.inputs import detect_topics, imu_stream, wheel_stream
 from graphfuse.smoother.scan import KeyframeScans, LoopClosure, ScanMatch, planar
 from graphfuse.smoother.selection import default_selection, selection_from_rl
 from graphfuse.smoother.sources import Ground, ImuOrientation, ImuPreintegration, Standstill, Step, WheelOdometry
+from graphfuse.smoother.time_offset import D as TD_KEY, TimeOffset
 from graphfuse.transforms import body_to_world_pose_covariance, matrix_to_rpy, parse_static_tf
 
 GRAVITY_WINDOW_S = 2.0    # at most this long a still start is averaged for the initial roll/pitch
@@ -150,6 +151,16 @@ class RoverSmoother:
         self.wheel_source = (WheelOdometry(self.wheel, self.sel.wheel, cfg, self.odom_name, cfg["failure"]["step_gate"])
                              if self.wheel is not None else None)
         self.standstill = Standstill(self.wheel, self.imu, cfg, self.name)
+        self.time_offset = None
+        if cfg["time_offset"]["enabled"]:
+            if self.wheel_source is not None and self.imu is not None:
+                self.time_offset = self.wheel_source.td = TimeOffset(cfg, self.dt, self.name)
+                self.notes.append(f"IMU-to-odometry time offset estimated online (prior sigma "
+                                  f"{cfg['time_offset']['prior_sigma'] * 1e3:g} ms; poses logged on the "
+                                  f"{cfg['time_offset']['output_clock']} clock)")
+            else:
+                self.dlog.add(self.t0, WARN, self.name, "time_offset.enabled needs both the wheels and the IMU: "
+                              "no time offset state")
         self.orientation = None
         if self.imu is not None and self.imu.orientation is not None and self.sel.imu.orientation:
             self.orientation = ImuOrientation(self.imu, self.sel.imu, cfg, self.imu_name)
@@ -236,8 +247,11 @@ class RoverSmoother:
         values.insert(X(k), pose)
         values.insert(V(k), np.asarray(vel, float))
         values.insert(B(k), bias)
-        self.backend.update(factors.priors(k, pose, vel, bias, rot_sigmas, pos_sigma, vel_sigma, bias_sigmas),
-                            values, {X(k): t, V(k): t, B(k): t})
+        graph = factors.priors(k, pose, vel, bias, rot_sigmas, pos_sigma, vel_sigma, bias_sigmas)
+        stamps = {X(k): t, V(k): t, B(k): t}
+        if self.time_offset is not None:
+            self.time_offset.segment(k, values, graph, stamps, t)
+        self.backend.update(graph, values, stamps)
         if self.scans is not None:
             self.scans.forget_before(k)
         self.seg_online = []
@@ -245,6 +259,8 @@ class RoverSmoother:
     def reload_newest(self, k: int) -> None:
         self.nav = gtsam.NavState(self.backend.pose(k), self.backend.velocity(k))
         self.bias = self.backend.bias(k)
+        if self.time_offset is not None:
+            self.time_offset.solved(k, self.nav.pose(), self.backend.vector(TD_KEY)[0])
 
     def planar_trajectory(self, k1: int) -> np.ndarray:
         est = self.backend.estimate()
@@ -390,9 +406,14 @@ class RoverSmoother:
         values.insert(X(k), guess)
         values.insert(V(k), np.asarray(v_guess, float))
         values.insert(B(k), self.bias)
+        stamps, remove = {X(k): s.b, V(k): s.b, B(k): s.b}, []
+        if self.time_offset is not None:
+            stamps[TD_KEY] = s.b          # fixed-lag: re-stamped every keyframe, never marginalised
+            remove = self.time_offset.take_refresh(s.graph)     # older twist factors, rebuilt (time_offset.py)
         try:
-            self.backend.update(s.graph, values, {X(k): s.b, V(k): s.b, B(k): s.b})
+            new_indices = self.backend.update(s.graph, values, stamps, remove)
             pose, vel, bias = self.backend.pose(k), self.backend.velocity(k), self.backend.bias(k)
+            td = self.backend.vector(TD_KEY)[0] if self.time_offset is not None else None
         except RuntimeError as e:      # e.g. IndeterminateLinearSystem on absurd input: never a traceback
             self.reset(k, s, "solver", f"gtsam raised {str(e).splitlines()[0][:200]}", trusted=False)
             return
@@ -403,6 +424,8 @@ class RoverSmoother:
             self.reset(k, s, *failed, trusted=False)
             return
         self.nav, self.bias = gtsam.NavState(pose, vel), bias
+        if self.time_offset is not None:
+            self.time_offset.solved(k, pose, td, self.backend, new_indices)
 
     def log_online(self, k: int, t_kf: float) -> None:
         if self.backend.online and (k % self.every == 0 or k == self.n_kf - 1 or k == self.backend.k0):
@@ -411,9 +434,19 @@ class RoverSmoother:
             self.cov_v = np.zeros((3, 3)) if mv is None else np.asarray(mv)
             R = self.nav.pose().rotation().matrix()
             self.cov_world = body_to_world_pose_covariance(R, matrix_to_rpy(R), np.asarray(self.last_cov[0]))
+            if self.time_offset is not None:
+                m = self.backend.marginal(TD_KEY)
+                self.td_sigma = float(np.sqrt(np.asarray(m)[0, 0])) if m is not None else None
         entry = (self.nav.pose(), self.nav.velocity(), self.bias, *self.last_cov)
         self.seg_online.append(entry)
-        self.states.add(self.stamp_ns(t_kf), *entry, self.omega_body(t_kf, self.bias))
+        to = self.time_offset
+        if to is None:
+            self.states.add(self.stamp_ns(t_kf), *entry, self.omega_body(t_kf, self.bias))
+        else:                           # the pose at t_kf on the odometry's clock (time_offset.output_clock)
+            to.record(self.stamp_ns(t_kf), t_kf, getattr(self, "td_sigma", None), self.diagnose)
+            shifted = to.output(to.poses.get(k - 1) if k > self.backend.k0 else None, self.nav.pose())
+            t_w = t_kf + (to.value if to.c["output_clock"] == "odom" else 0.0)
+            self.states.add(self.stamp_ns(t_kf), shifted, *entry[1:], self.omega_body(t_w, self.bias))
         if self.scans is not None:     # the candidate gate needs each keyframe's estimate and world covariance
             self.scans.remember(k, planar(self.nav.pose()), self.cov_world)
 
@@ -422,9 +455,24 @@ class RoverSmoother:
         self.gtsam_s += self.backend.gtsam_s
         self.update_s += self.backend.update_s
         smoothed, failing = StateCollector(), []
+        to, td_final, td_sigma = self.time_offset, None, None
+        if to is not None:
+            try:
+                td_final = float(self.backend.vector(TD_KEY)[0])
+                m = self.backend.marginal(TD_KEY)
+                td_sigma = float(np.sqrt(np.asarray(m)[0, 0])) if m is not None else None
+            except RuntimeError:
+                pass
         for k, (pose, vel, bias, cx, cb) in enumerate(self.smoothed_parts):
             t_kf = self.keyframe_time(k)
-            smoothed.add(self.stamp_ns(t_kf), pose, vel, bias, cx, cb, self.omega_body(t_kf, bias))
+            if to is None:
+                smoothed.add(self.stamp_ns(t_kf), pose, vel, bias, cx, cb, self.omega_body(t_kf, bias))
+            else:
+                td = to.value if td_final is None else td_final
+                prev = self.smoothed_parts[k - 1][0] if k > 0 else None
+                t_w = t_kf + (td if to.c["output_clock"] == "odom" else 0.0)
+                smoothed.add(self.stamp_ns(t_kf), to.output(prev, pose, td), vel, bias, cx, cb,
+                             self.omega_body(t_w, bias))
             if not self.backend.online:     # batch solves at the end: its failure tests can only run here
                 failed = health.check(pose, vel, bias, cfg["failure"])
                 if failed is not None:
@@ -450,6 +498,13 @@ class RoverSmoother:
                 "imu_steps_rejected": self.imu_source.rejections, "batch_keyframes_failing": len(failing),
                 "standstills": self.standstill.count,
                 "orientation_factors": self.orientation.used if self.orientation else 0}
+        if to is not None:
+            meta["time_offset"] = to.meta(td_final, td_sigma)
+            tdm = meta["time_offset"]
+            sig = tdm["sigma_s"]
+            self.diagnose(self.keyframe_time(self.n_kf - 1), OK if abs(tdm["final_s"]) <= to.c["max"] else WARN,
+                          self.name, f"time offset: IMU stamps {tdm['final_s'] * 1e3:+.1f} +- {sig * 1e3:.1f} ms "
+                          f"relative to the odometry (final estimate; prior sigma {to.c['prior_sigma'] * 1e3:g} ms)")
         if self.scan_source is not None and self.scan_source.stats["factors"] == 0:
             self.dlog.add(self.t0, WARN, self.scans.name, f"{self.scans.name} gave no scan factor: "
                           f"{self.scans.n_missing} keyframes had no scan within {self.scans.max_offset * 1e3:.0f} ms, "

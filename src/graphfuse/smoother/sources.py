@@ -138,6 +138,7 @@ class WheelOdometry:
         self.gate = {n: chi2.ppf(1.0 - gate_p, n) if gate_p > 0 else np.inf for n in (1, 2, 3)}
         self.was_ok, self.gap_start = True, None
         self.say = RateLimited()
+        self.td = None          # the time offset state (time_offset.py), when estimated: the estimator sets it
 
     def _innovation(self, s: Step, wf, cov6, imu: ImuPreintegration | None) -> None:
         if s.pred is None:
@@ -145,6 +146,8 @@ class WheelOdometry:
         probe = gtsam.Values()
         probe.insert(X(s.k - 1), s.nav_prev.pose())
         probe.insert(X(s.k), s.pred.pose())
+        if self.td is not None and isinstance(wf, gtsam.CustomFactor):    # with td: td (and X(k-2)) as estimated
+            self.td.probe(s.k, probe)
         idx = [i for i, n in ((2, "yaw"), (3, "x"), (4, "y")) if cov6[i, i] < factors.LOOSE ** 2]
         if not idx:
             return
@@ -192,12 +195,15 @@ class WheelOdometry:
             fused = tuple(n for n, v in (("x", "vx"), ("y", "vy"), ("yaw", "vyaw")) if self.fused[v])
             cov6 = factors.wheel_covariance6(delta, P, self.cfg, fused, z_var)
             wf = factors.wheel_factor(s.k, delta, dz, cov6, self.cfg)
+            measured = wf.measured()
+            if self.td is not None:
+                wf = self.td.wrap(s, wf)
             s.graph.add(wf)
             s.wheel = (delta, P, cov6, z_var is not None)
             if s.online:                                   # batch has no insertion-time estimate
                 self._innovation(s, wf, cov6, imu)
             if s.pred is None:
-                s.pose_guess = s.nav_prev.pose().compose(wf.measured())
+                s.pose_guess = s.nav_prev.pose().compose(measured)
         if self.sel.pose:
             self._pose_increment(s, P if ok else None)
         if self.was_ok and not ok and self.topic:
@@ -219,7 +225,8 @@ class WheelOdometry:
                                                     "takes the twist-propagated covariance")
         fused = tuple(n for n in ("x", "y", "yaw") if n in self.sel.pose)
         cov6 = factors.wheel_covariance6(delta, P, self.cfg, fused)
-        s.graph.add(factors.wheel_factor(s.k, delta, 0.0, cov6, self.cfg))
+        wf = factors.wheel_factor(s.k, delta, 0.0, cov6, self.cfg)
+        s.graph.add(self.td.wrap(s, wf) if self.td is not None else wf)
         if s.pose_guess is None and s.pred is None:
             s.pose_guess = s.nav_prev.pose().compose(factors.planar_pose3(delta))
 
