@@ -25,6 +25,8 @@ Columns (online estimate):
 - gyro_bias_error_z, gyro_bias_sigma_z: final gyro-z bias error and its sigma (estimators with a bias state)
 - resets: the smoother's failure resets (a failure test tripped and it restarted from the last good keyframe);
   None for estimators without failure detection
+- time_offset_s, time_offset_sigma_s: the smoother's online IMU-to-odometry time offset estimate and its marginal
+  sigma (time_offset.enabled; > 0: IMU stamps late); None for estimators without the state
 - runtime_s: estimator run time (wall clock; the only column that differs between identical runs)
 - end_error_m, end_error_xy_m, end_tolerance_m, end_within, end_error_smoothed_m: a recording's end-point target
   (a peer's pass criterion): distance of the last online (and smoothed) position from it, 3D and in the plane,
@@ -77,6 +79,8 @@ NUMBER_COLUMNS = {
     "gyro_bias_sigma_z": "metrics.online.gyro_bias.final_sigma.2",
     "transform_age_mean_s": "metrics.transform_age.mean",
     "resets": "resets",
+    "time_offset_s": "time_offset_s",
+    "time_offset_sigma_s": "time_offset_sigma_s",
     "check_warn": "check.faulted.summary.warn",
     "check_error": "check.faulted.summary.error",
     "end_error_m": "metrics.online.end_point.error_m",

@@ -71,6 +71,8 @@ class JobRecord:
     check: JobChecks = field(default_factory=JobChecks)
     diagnostics: dict[str, int] = field(default_factory=dict)     # "LEVEL source" -> count
     resets: int | None = None                # failure resets of an estimator that has them (the smoother)
+    time_offset_s: float | None = None       # the smoother's online IMU-odometry time offset estimate (time_offset)
+    time_offset_sigma_s: float | None = None  # and its marginal sigma; None without the state
     estimator_output: str = ""
     metrics: Metrics | None = None
     error: str = ""

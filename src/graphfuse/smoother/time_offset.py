@@ -140,6 +140,7 @@ def threshold_map(cfg: dict) -> gtsam.ISAM2ThresholdMap:
     return m
 
 
+MIN_MOTION_M, MIN_MOTION_RAD = 0.001, 0.001   # per keyframe step: below both, the plain wheel factor (at rest)
 REFRESH_AFTER = 3     # keyframes after which a twist-data factor is rebuilt with the smoothed twists
 
 
@@ -175,6 +176,7 @@ class TimeOffset:
         self.bound_hits = 0
         self.factors = 0
         self.refreshed = 0
+        self.was_moving = False
 
     # -- graph ------------------------------------------------------------------------------------------
     def segment(self, k: int, values: gtsam.Values, graph: gtsam.NonlinearFactorGraph, stamps: dict, t: float):
@@ -195,6 +197,11 @@ class TimeOffset:
         it to s.graph next)."""
         k = s.k
         if not self.usable(k):
+            return plain
+        z = plain.measured()
+        moving = (np.linalg.norm(np.asarray(z.translation())) > MIN_MOTION_M or abs(z.rotation().yaw()) > MIN_MOTION_RAD)
+        moving, self.was_moving = moving or self.was_moving, moving     # a start from rest is evidence
+        if not moving:          # at rest td is unobservable: a shifted factor would only fit the twist's noise
             return plain
         self.factors += 1
         z, noise = plain.measured(), plain.noiseModel()

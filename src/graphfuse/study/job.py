@@ -112,6 +112,8 @@ def run_job(job: Job) -> dict:
             fault_windows_s=[[(a - start_ns) / NS, (b - start_ns) / NS] for a, b in windows], runtime_s=runtime,
             check=JobChecks(_check_summary(check_input), _check_summary(check_faulted)),
             diagnostics=_diagnostic_counts(log), resets=log.meta.get("resets"),
+            time_offset_s=(log.meta.get("time_offset") or {}).get("final_s"),
+            time_offset_sigma_s=(log.meta.get("time_offset") or {}).get("sigma_s"),
             estimator_output=chatter.getvalue()[-4000:], metrics=m)
         series = _series_arrays(m, truth, opts)
     except Exception as e:        # a failing estimator is a result to report, not a crash of the study

@@ -121,7 +121,10 @@ def run_mission_job(job: Job) -> dict:
             record, status="ok", start_ns=int(rec.start_ns), end_ns=int(rec.end_ns), faults_applied=applied,
             fault_windows_s=[[(a - rec.start_ns) / 1e9, (b - rec.start_ns) / 1e9] for a, b in windows],
             runtime_s=stream.seconds, check=JobChecks(checked, checked), diagnostics=_diagnostic_counts(log),
-            resets=log.meta.get("resets"), estimator_output=chatter.getvalue()[-4000:], metrics=m, navigation=nav)
+            resets=log.meta.get("resets"),
+            time_offset_s=(log.meta.get("time_offset") or {}).get("final_s"),
+            time_offset_sigma_s=(log.meta.get("time_offset") or {}).get("sigma_s"),
+            estimator_output=chatter.getvalue()[-4000:], metrics=m, navigation=nav)
         series = _series_arrays(m, truth, opts)
     except Exception as e:        # a failing job is a result to report, not a crash of the study
         record, series, log = failed(record, e), None, None

@@ -59,6 +59,8 @@ def run_recorded_job(job: Job) -> dict:
         record = dataclasses.replace(
             record, status="ok", start_ns=int(rec.start_ns), end_ns=int(rec.end_ns), runtime_s=runtime,
             check=JobChecks(checked, checked), diagnostics=_diagnostic_counts(log), resets=log.meta.get("resets"),
+            time_offset_s=(log.meta.get("time_offset") or {}).get("final_s"),
+            time_offset_sigma_s=(log.meta.get("time_offset") or {}).get("sigma_s"),
             estimator_output=chatter.getvalue()[-4000:], metrics=m)
         series = _series(m, truth)
     except Exception as e:        # a failing job is a result to report, not a crash of the study
