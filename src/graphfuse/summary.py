@@ -25,6 +25,8 @@ Columns (online estimate):
 - gyro_bias_error_z, gyro_bias_sigma_z: final gyro-z bias error and its sigma (estimators with a bias state)
 - resets: the smoother's failure resets (a failure test tripped and it restarted from the last good keyframe);
   None for estimators without failure detection
+- time_offset_s, time_offset_sigma_s: the smoother's online IMU-to-odometry time offset estimate and its marginal
+  sigma (time_offset.enabled; > 0: IMU stamps late); only rows of estimators with the state have them
 - runtime_s: estimator run time (wall clock; the only column that differs between identical runs)
 - end_error_m, end_error_xy_m, end_tolerance_m, end_within, end_error_smoothed_m: a recording's end-point target
   (a peer's pass criterion): distance of the last online (and smoothed) position from it, 3D and in the plane,
@@ -83,6 +85,8 @@ NUMBER_COLUMNS = {
     "gyro_bias_sigma_z": "metrics.online.gyro_bias.final_sigma.2",
     "transform_age_mean_s": "metrics.transform_age.mean",
     "resets": "resets",
+    "time_offset_s": "time_offset_s",
+    "time_offset_sigma_s": "time_offset_sigma_s",
     "check_warn": "check.faulted.summary.warn",
     "check_error": "check.faulted.summary.error",
     "end_error_m": "metrics.online.end_point.error_m",
@@ -153,7 +157,7 @@ def row_from_metrics(rec: dict) -> dict:
         row["error"] = at(rec, _SOURCE["error"]) or ""
         return row
     # a closed-loop mission's columns only in a mission's rows, a health monitor's only in a guarded estimator's
-    has = {root: rec.get(root) is not None for root in ("navigation", "health")}
+    has = {root: rec.get(root) is not None for root in ("navigation", "health", "time_offset_s", "time_offset_sigma_s")}
     row.update({k: at(rec, path) for k, path in _NUMBER.items() if has.get(path[0], True)})
     nis, n_tot, n_in = {}, 0, 0.0
     for sensor, s in sorted((at(rec, _SOURCE["nis"]) or {}).items()):
