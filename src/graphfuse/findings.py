@@ -105,7 +105,7 @@ def build_findings(summary: dict) -> dict:
                   + _dropout_statements(by, scenarios, estimators) + _smoothness_statements(by, scenarios, estimators)
                   + _recording_statements(summary, ok))
     from graphfuse.findings_faults import fault_aware_statements     # it reads this module's helpers
-    statements += fault_aware_statements(ok, scenarios, faults, estimators)
+    statements += fault_aware_statements(ok, scenarios, faults, estimators, summary.get("injected_time_offsets"))
     out = {"thresholds": dict(THRESHOLDS), "nees_band": list(chi2_band(3, 1, THRESHOLDS["confidence"])),
            "matrices": matrices, "statements": statements}
     if missions:
@@ -401,6 +401,7 @@ KIND_HEADINGS = {"fault": "Which faults hurt which estimator, and did its innova
                  "dropout": "Recovery after the IMU dropout", "smoothness": "Smoothness: a 10x weaker IMU (R x10)",
                  "guard": "Guarded estimators: the sensor-health monitor over every seed",
                  "repair": "Repaired bags (graphfuse repair) against nominal, over every seed",
+                 "time_offset": "Online IMU-to-odometry time offset against the injected one, over every seed",
                  "recording": "Recorded bags against their reference",
                  "navigation": "Closed-loop missions: goals truly reached when the estimator believed it had arrived"}
 

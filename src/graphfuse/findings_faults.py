@@ -128,5 +128,39 @@ def repair_statements(ok: list[dict], scenarios: list, faults: list, estimators:
     return out
 
 
-def fault_aware_statements(ok: list[dict], scenarios: list, faults: list, estimators: list) -> list[dict]:
-    return guard_statements(ok, scenarios, faults, estimators) + repair_statements(ok, scenarios, faults, estimators)
+def time_offset_statements(ok: list[dict], scenarios: list, faults: list, estimators: list,
+                           injected: dict) -> list[dict]:
+    """Per scenario, case and estimator with an online time-offset estimate: its estimates over the seeds
+    against the injected offset (0 on a case without one), and the ATE against the same estimator's nominal."""
+    rows = _by_case(ok)
+    out = []
+    for s in scenarios:
+        for e in estimators:
+            nominal = mean(r.get("ate_m") for r in rows.get((s, NOMINAL, e)) or [])
+            for f in faults:
+                rr = [r for r in rows.get((s, f, e)) or [] if num(r.get("time_offset_s")) is not None]
+                if not rr:
+                    continue
+                truth = float(injected.get(f) or 0.0)
+                err = [num(r["time_offset_s"]) - truth for r in rr]
+                sig = [num(r.get("time_offset_sigma_s")) for r in rr]
+                sig = [v for v in sig if v is not None]
+                ratio = [num(r.get("ate_m")) / nominal for r in rr if nominal and num(r.get("ate_m")) is not None]
+                text = (f"{e} on {s}, {f}: time offset {1e3 * mean(r['time_offset_s'] for r in rr):+.1f} ms mean over "
+                        f"{len(rr)} runs against {1e3 * truth:+.0f} ms injected: error mean {1e3 * mean(err):+.1f} ms, "
+                        f"largest {1e3 * max(err, key=abs):+.1f} ms"
+                        + (f" (sigma {1e3 * mean(sig):.1f} ms)" if sig else "")
+                        + (f"; ATE x{mean(ratio):.2f} of its nominal (worst x{max(ratio):.2f})" if ratio and f != NOMINAL
+                           else ""))
+                out.append({"kind": "time_offset", "scenario": s, "fault": f, "estimator": e, "text": text,
+                            "numbers": {"injected_s": truth, "error_mean_s": mean(err),
+                                        "error_max_abs_s": max(abs(v) for v in err), "sigma_mean_s": mean(sig),
+                                        "ate_ratio_mean": mean(ratio), "ate_ratio_max": max(ratio, default=None)},
+                            "evidence": [ev(s, f, e)]})
+    return out
+
+
+def fault_aware_statements(ok: list[dict], scenarios: list, faults: list, estimators: list,
+                           injected: dict | None = None) -> list[dict]:
+    return (guard_statements(ok, scenarios, faults, estimators) + repair_statements(ok, scenarios, faults, estimators)
+            + time_offset_statements(ok, scenarios, faults, estimators, injected or {}))

@@ -228,7 +228,11 @@ def build_summary(results_dir: str | Path) -> dict:
         rows.append(row)
     out = {"study": st["name"], "description": st.get("description", ""), "scenarios": st["scenarios"],
            "faults": [f["name"] for f in st["faults"]], "estimators": st["estimators"], "notes": st["notes"],
-           "not_applicable": st.get("not_applicable", []), "rows": rows, "recordings": st.get("recordings", [])}
+           "not_applicable": st.get("not_applicable", []), "rows": rows, "recordings": st.get("recordings", []),
+           # each case's injected IMU time offset, s (what an online offset estimate is judged against)
+           "injected_time_offsets": {f["name"]: sum(i["offset"] for i in f.get("inject") or []
+                                                    if i.get("kind") == "time-offset" and "imu" in i.get("topic", ""))
+                                     for f in st["faults"]}}
     if st.get("missions"):
         out.update(missions=st["missions"], mission_skipped=st.get("mission_skipped", []))
     out["findings"] = build_findings(out)
