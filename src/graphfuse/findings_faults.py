@@ -145,17 +145,23 @@ def time_offset_statements(ok: list[dict], scenarios: list, faults: list, estima
                 err = [num(r["time_offset_s"]) - truth for r in rr]
                 sig = [num(r.get("time_offset_sigma_s")) for r in rr]
                 sig = [v for v in sig if v is not None]
+                by_seed = {r.get("seed"): num(r.get("ate_m")) for r in rows.get((s, NOMINAL, e)) or []}
+                paired = [num(r.get("ate_m")) / by_seed[r.get("seed")] for r in rr if by_seed.get(r.get("seed"))
+                          and num(r.get("ate_m")) is not None]
                 ratio = [num(r.get("ate_m")) / nominal for r in rr if nominal and num(r.get("ate_m")) is not None]
                 text = (f"{e} on {s}, {f}: time offset {1e3 * mean(r['time_offset_s'] for r in rr):+.1f} ms mean over "
                         f"{len(rr)} runs against {1e3 * truth:+.0f} ms injected: error mean {1e3 * mean(err):+.1f} ms, "
-                        f"largest {1e3 * max(err, key=abs):+.1f} ms"
+                        f"largest {1e3 * max(err, key=abs):+.1f} ms, {sum(abs(v) <= 0.005 for v in err)} of {len(err)} within "
+                        f"5 ms"
                         + (f" (sigma {1e3 * mean(sig):.1f} ms)" if sig else "")
-                        + (f"; ATE x{mean(ratio):.2f} of its nominal (worst x{max(ratio):.2f})" if ratio and f != NOMINAL
-                           else ""))
+                        + (f"; mean ATE x{mean(ratio):.2f} of its nominal mean" if ratio and f != NOMINAL else "")
+                        + (f", per seed x{min(paired):.2f} to x{max(paired):.2f} of the same seed's nominal"
+                           if paired and f != NOMINAL else ""))
                 out.append({"kind": "time_offset", "scenario": s, "fault": f, "estimator": e, "text": text,
                             "numbers": {"injected_s": truth, "error_mean_s": mean(err),
                                         "error_max_abs_s": max(abs(v) for v in err), "sigma_mean_s": mean(sig),
-                                        "ate_ratio_mean": mean(ratio), "ate_ratio_max": max(ratio, default=None)},
+                                        "ate_ratio_mean": mean(ratio), "ate_ratio_paired_max": max(paired, default=None),
+                                        "within_5ms": sum(abs(v) <= 0.005 for v in err)},
                             "evidence": [ev(s, f, e)]})
     return out
 
