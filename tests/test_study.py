@@ -69,15 +69,18 @@ def test_default_study_runs_every_estimator_and_skips_one_that_fails_to_import(m
     monkeypatch.setattr(registry, "get", get)
     st = study.load_study(DEFAULT)
     plan = study.plan_study(st, "/nonexistent-results")
-    assert plan.estimators == real_available()
-    assert any("estimator 'broken' skipped" in n and "not_there" in n for n in plan.notes)
+    # the default study names every registered estimator but smoother+td (its own study: its cost)
+    assert set(plan.estimators) == set(real_available()) - {"broken", "smoother+td"}
+    everything = study.plan_study(dataclasses.replace(st, estimators=["*"]), "/nonexistent-results")
+    assert everything.estimators == real_available()
+    assert any("estimator 'broken' skipped" in n and "not_there" in n for n in everything.notes)
     assert {j.scenario for j in plan.jobs} == {"straight_turn_straight", "loop", "corridor"}
     assert [f.name for f in st.faults] == ["nominal", "imu_sign_flip", "imu_offset_100ms", "imu_dropout_10s",
                                           "imu_r_x10", "duplicated_wheel"]
     # duplicated_wheel is a config variant: run only by the estimators that have one, the others are "n/a"
     dup = {j.estimator for j in plan.jobs if j.fault == "duplicated_wheel"}
-    assert dup == {"ekf", "ekf+bias", "smoother", "smoother-fixed-lag", "smoother-batch"} & set(real_available())
-    assert all(("duplicated_wheel", e) in plan.not_applicable for e in set(real_available()) - dup)
+    assert dup == {"ekf", "ekf+bias", "smoother", "smoother-fixed-lag", "smoother-batch"} & set(plan.estimators)
+    assert all(("duplicated_wheel", e) in plan.not_applicable for e in set(plan.estimators) - dup)
     for j in plan.jobs:        # "{scenario}" in an option is replaced by the job's own scenario file
         assert all("{scenario}" not in str(v) for _, v in j.options)
     cfg = {j.config_path for j in plan.jobs if j.fault == "duplicated_wheel"}
