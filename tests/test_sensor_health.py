@@ -110,10 +110,13 @@ def test_windowed_nis_isolates_a_third_sensor_but_not_one_of_the_yaw_rate_pair()
     assert "same yaw rate" in h2.events[0].message
 
 
-def test_batch_feeding_equals_incremental_feeding():
+def test_same_inputs_give_the_same_decisions():
     a = drive(monitor(), 30.0, imu_gap=(10.0, 15.0), accel_z=GRAVITY)
     b = drive(monitor(), 30.0, imu_gap=(10.0, 15.0), accel_z=GRAVITY)
-    assert a.summary() == b.summary() and a.events
+    assert a.events and a.summary() == b.summary()
+    c = drive(monitor(), 30.0, imu_gap=(10.0, 15.0), accel_z=GRAVITY, seed=1)     # other noise, same decisions
+    assert [(e.t_ns, e.action, e.sensor, e.test) for e in c.events] == [(e.t_ns, e.action, e.sensor, e.test)
+                                                                         for e in a.events]
 
 
 @pytest.mark.parametrize("key,value", [("window_s", 0), ("alpha", 1.0), ("min_dof", 2.5), ("enabled", "yes"),

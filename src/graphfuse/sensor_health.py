@@ -184,7 +184,9 @@ class _Series:
 class SensorHealth:
     """The monitor of one run. Feed it raw base-frame rows (`wheel_rows`, `imu_rows`) as they arrive and each
     innovation as it is computed (`innovation`); call `advance(t)` before deciding whether to fuse a
-    measurement stamped t (`admitted`)."""
+    measurement stamped t (`admitted`). Feed rows no further ahead than the next `advance`: the windows take
+    only rows stamped up to the evaluation time, but the stale test reads the newest stamp fed (the EKF feeds
+    each message as it fuses it, the smoother each keyframe interval before advancing to its end)."""
 
     def __init__(self, cfg: HealthConfig, wheel: str | None = None, imu: str | None = None, others=(),
                  origin_ns: int | None = None):
