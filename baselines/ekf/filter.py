@@ -23,7 +23,8 @@ differently, and why it is the same thing:
   with the bias extension). With Hc = H[:, c]:  H x = Hc x[c],  P H' = P[:, c] Hc',  H P H' = Hc (P H')[c, :].
   For a pure selection (Hc = I, the usual case) these are plain index reads, bit-for-bit what the matrix
   products give.
-- S^-1 for k <= 3 by the closed form (adjugate / determinant) instead of a LAPACK call; np.linalg.inv else.
+- S^-1 for k <= 3 by the closed form (adjugate / determinant) instead of a LAPACK call; LAPACK's dgesv (the LU
+  solve S X = I that np.linalg.inv wraps) called directly else.
 - Joseph form without n x n products by (I - K H):
       (I - K H) P (I - K H)' + K R K'  =  P - K L' - L K' + K S K'         with L = P H', S = H P H' + R
   (expand the product; it holds for any gain K, so the Joseph form's robustness to gain errors is kept).
@@ -40,6 +41,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+from scipy.linalg import lapack
 
 from graphfuse.transforms import wrap_angle
 
@@ -81,8 +83,12 @@ class MeasurementModel(NamedTuple):
         return cls(cols, Hc)
 
 
+_EYE = [np.eye(k) for k in range(16)]
+
+
 def small_inv(S: np.ndarray) -> np.ndarray:
-    """S^-1 for a small square S: closed form (adjugate / determinant) for k <= 3, LAPACK above. Raises
+    """S^-1 for a small square S: closed form (adjugate / determinant) for k <= 3, LAPACK's LU solve S X = I above
+    (dgesv: what np.linalg.inv computes, without its per-call wrapper, a third of an update's time). Raises
     np.linalg.LinAlgError when S is exactly singular, as np.linalg.inv does."""
     k = S.shape[0]
     if k == 1:
@@ -107,7 +113,12 @@ def small_inv(S: np.ndarray) -> np.ndarray:
         return np.array(((A * r, (c * h - b * i) * r, (b * f - c * e) * r),
                          (B * r, (a * i - c * g) * r, (c * d - a * f) * r),
                          (C * r, (b * g - a * h) * r, (a * e - b * d) * r)))
-    return np.linalg.inv(S)
+    if k >= len(_EYE):
+        return np.linalg.inv(S)
+    _, _, S_inv, info = lapack.dgesv(S, _EYE[k])
+    if info > 0:
+        raise np.linalg.LinAlgError("Singular matrix")
+    return S_inv
 
 
 # Where the non-identity entries of F sit, in the order transfer() lists their values.
@@ -145,7 +156,7 @@ class Ekf:
     def transfer(self, dt: float, x: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """f(x) and its Jacobian F = df/dx for a step of dt seconds."""
         x = self.x if x is None else x
-        _, _, _, r, p, yw, vx, vy, vz, wx, wy, wz, ax, ay, az = x[:N_BASE].tolist()
+        x0, x1, x2, r, p, yw, vx, vy, vz, wx, wy, wz, ax, ay, az = x[:N_BASE].tolist()
         cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(yw), math.sin(yw)
         tp, secp = sp / cp, 1.0 / cp
         # Rotation body -> world, R = Rz(yaw) Ry(pitch) Rx(roll).
@@ -163,15 +174,9 @@ class Ekf:
         ydot = q * secp
 
         xf = x.copy()
-        xf[0] += Ru[0]
-        xf[1] += Ru[1]
-        xf[2] += Ru[2]
-        xf[3] = wrap(r + rdot * dt)
-        xf[4] = wrap(p + pdot * dt)
-        xf[5] = wrap(yw + ydot * dt)
-        xf[6] += ax * dt
-        xf[7] += ay * dt
-        xf[8] += az * dt
+        xf[:9] = (x0 + Ru[0], x1 + Ru[1], x2 + Ru[2],                                  # p + R u
+                  wrap(r + rdot * dt), wrap(p + pdot * dt), wrap(yw + ydot * dt),    # rpy + E w dt
+                  vx + ax * dt, vy + ay * dt, vz + az * dt)                          # v + a dt
 
         # dR/droll u = R (e_x x u);  dR/dyaw u = e_z x (R u);  dR/dpitch u = Rz Ry (e_y x (Rx u)).
         dr = (R01 * -uz + R02 * uy, R11 * -uz + R12 * uy, R21 * -uz + R22 * uy)

@@ -151,6 +151,29 @@ class _Slot:
     line: tuple | None = None
 
 
+class StateBuffer:
+    """The logged states (t, x, P) in preallocated arrays: the cycle loop writes row `n` in place (no per-cycle
+    copy, list or final stack of 15x15 arrays); `reserve` grows the arrays (doubling) before a run of cycles."""
+
+    def __init__(self, dim: int):
+        self.t = np.zeros(0, np.int64)
+        self.x = np.zeros((0, dim))
+        self.P = np.zeros((0, dim, dim))
+        self.n = 0
+
+    def reserve(self, extra: int) -> None:
+        """Room for `extra` more rows (a cycle logs at most one state)."""
+        need = self.n + extra
+        if need <= len(self.t):
+            return
+        cap = max(need, 2 * len(self.t))
+        for name in ("t", "x", "P"):
+            old = getattr(self, name)
+            new = np.empty((cap,) + old.shape[1:], old.dtype)
+            new[:self.n] = old[:self.n]
+            setattr(self, name, new)
+
+
 # ------------------------------------------------------------------------------------------------------------
 # Vectorised geometry
 def _block_rotate(C: np.ndarray, Rm: np.ndarray) -> np.ndarray:
@@ -613,13 +636,13 @@ class RosFilter:
                        dynamic_process_noise=p.dynamic_process_noise_covariance)
         self._period = int(round(1e9 / p.frequency))
         self._timeout = int(round(p.sensor_timeout * 1e9))
-        self._events: list[tuple] = []                  # processed (cycle, stamp, part, row), in order
+        self._events: list[np.ndarray] = []             # processed (cycle, stamp, part, row), in order, per run
         self._rec: list[list] = []                      # per part: [y, S, K, nis, accepted] lists
         self._initialized = False
         self._t_filter = self._t_logged = None
         self._n_bad, self._bias_said, self._in_timeout = 0, False, False
         self._lag_warned: set[str] = set()
-        self._st_t, self._st_x, self._st_P = [], [], []
+        self._states = StateBuffer(self.n)
         self._started = True
 
     def push(self, name: str, rows: Topic) -> None:
@@ -710,12 +733,18 @@ class RosFilter:
         thr_ = [part.threshold for part in parts]
         gravity_ = [part.gravity_rows is not None for part in parts]
         record_gain = cfg.record_gain
-        st_t, st_x, st_P, events, rec = self._st_t, self._st_x, self._st_P, self._events, self._rec
+        rec = self._rec
+        states = self._states
+        states.reserve(max(0, m_end - self._m))
+        st_t, st_x, st_P, ns = states.t, states.x, states.P, states.n
+        max_position = cfg.max_position
+        isfinite = math.isfinite
         update = ekf.update
         initialized, t_filter, t_logged = self._initialized, self._t_filter, self._t_logged
         n_bad, bias_said, in_timeout, lag_warned = self._n_bad, self._bias_said, self._in_timeout, self._lag_warned
         ev_cycle, ev_stamp, _, _, ev_part, ev_row = self._pending
-        j, n_ev = self._j, len(ev_cycle)
+        j0 = j = self._j
+        n_ev = len(ev_cycle)
         t_start, period, timeout = self._t_start, self._period, self._timeout
         health = self.health
         measured_ = [None if len(part.measured) == len(part.rows) else part.measured for part in parts]
@@ -725,7 +754,6 @@ class RosFilter:
             tc = t_start + m * period
             while j < n_ev and ev_cycle[j] == m:
                 stamp, k, i = ev_stamp[j], ev_part[j], ev_row[j]
-                events.append((m, stamp, k, i))
                 j += 1
                 part = parts[k]
                 z, R = part.z[i], part.R[i]
@@ -785,17 +813,20 @@ class RosFilter:
                     t_filter = tc
                 if t_logged is None or t_filter > t_logged:
                     x_now = ekf.x
-                    if not (np.isfinite(x_now).all() and np.abs(x_now[0:3]).max() <= cfg.max_position):
+                    px, py, pz = x_now[0:3].tolist()
+                    # x.x finite: every entry is (the exact test below only when it is not, e.g. on overflow)
+                    if not ((isfinite(x_now.dot(x_now)) or np.isfinite(x_now).all())
+                            and abs(px) <= max_position and abs(py) <= max_position and abs(pz) <= max_position):
                         # a state check per cycle: a non-finite or absurd state is never logged; the filter goes
                         # back to the last logged one (its covariance inflated by the time since) and says so
                         n_bad += 1
                         if n_bad <= 3 or n_bad in (10, 100, 1000):
                             self.diag.add(tc, ERROR, "filter", f"state not finite or beyond max_position "
-                                          f"{cfg.max_position:g} m at {t_filter * 1e-9:.3f} s: restored the last good "
+                                          f"{max_position:g} m at {t_filter * 1e-9:.3f} s: restored the last good "
                                           f"state ({n_bad} so far)")
-                        if not st_t:
+                        if not ns:
                             continue
-                        ekf.x, ekf.P = st_x[-1].copy(), st_P[-1].copy()
+                        ekf.x, ekf.P = st_x[ns - 1].copy(), st_P[ns - 1].copy()
                         ekf.predict((t_filter - t_logged) * 1e-9)
                         if not np.isfinite(ekf.x).all():
                             continue
@@ -807,10 +838,14 @@ class RosFilter:
                                       f"{np.round(ekf.x[N_BASE:], 3).tolist()} rad/s at {t_filter * 1e-9:.3f} s is "
                                       f"{beyond('', cfg.max_gyro_bias, 'rad/s').strip()}: the gyro and the other yaw "
                                       f"sources disagree (`graphfuse check` compares their yaw rates)")
-                    st_x.append(ekf.x.copy())
-                    st_P.append(ekf.P.copy())
-                    st_t.append(t_filter)
+                    st_x[ns] = ekf.x
+                    st_P[ns] = ekf.P
+                    st_t[ns] = t_filter
+                    ns += 1
                     t_logged = t_filter
+        states.n = ns
+        if j > j0:      # the rows processed are the queue's, in its order: one array per run of cycles
+            self._events.append(np.array([ev_cycle[j0:j], ev_stamp[j0:j], ev_part[j0:j], ev_row[j0:j]], np.int64).T)
         self._m = max(self._m, m_end)
         self._j = j
         self._initialized, self._t_filter, self._t_logged = initialized, t_filter, t_logged
@@ -855,10 +890,11 @@ class RosFilter:
         m_end = (t_ns - self._t_start) // self._period
         if m_end > self._m:
             self._run_cycles(m_end)
-        if not self._st_t:
+        st = self._states
+        if not st.n:
             return None
-        return Belief(int(self._st_t[-1]), self.p.world_frame, self._st_x[-1][0:6].copy(),
-                      self._st_P[-1][0:6, 0:6].copy())
+        return Belief(int(st.t[st.n - 1]), self.p.world_frame, st.x[st.n - 1, 0:6].copy(),
+                      st.P[st.n - 1, 0:6, 0:6].copy())
 
     def finish(self) -> EstimateLog:
         """Run the cycles until every message pushed is received and processed (robot_localization's loop on the
@@ -888,14 +924,12 @@ class RosFilter:
         new_index[order] = np.arange(len(order))
         self.parts = [self.parts[k] for k in order]
         rec = [self._rec[k] if k < len(self._rec) else [[], [], [], [], []] for k in order]
-        events = np.array(self._events, np.int64).reshape(-1, 4)
+        events = np.concatenate(self._events) if self._events else np.zeros((0, 4), np.int64)
         if len(events):
             events[:, 2] = new_index[events[:, 2]]
-        n = len(self._st_t)
-        x = np.array(self._st_x).reshape(n, self.n)
-        P = np.array(self._st_P).reshape(n, self.n, self.n)
+        st = self._states
         cols = [[r[c] for r in rec] for c in range(5)]      # per part: y, S, K, NIS, accepted
-        return self._log(self._st_t, x, P, events[1:], *cols)
+        return self._log(st.t[:st.n], st.x[:st.n], st.P[:st.n], events[1:], *cols)
 
     def run(self, inputs: Recording) -> EstimateLog:
         """The batch run: the streaming loop over a whole recording (start, every topic pushed, finish)."""
