@@ -1,12 +1,16 @@
 """EKF benchmark on long_run: filter cycles per second, real-time factor, and the same predict/update sequence
 through our Ekf versus filterpy's ExtendedKalmanFilter. Prints numbers and ratios (not part of the tests).
 
-    .venv/bin/python benchmarks/bench_ekf.py [scenario.toml] [--repeat N]
+    .venv/bin/python benchmarks/bench_ekf.py [scenario.toml] [--repeat N] [--profile]
 
-Every timing is the best of N runs (default 5), and ours and filterpy's are interleaved, so that a busy
-machine slows both alike; wall-clock and process CPU time are both shown (on a shared machine the CPU time
-is the steadier of the two). BLAS is held to one thread (unless the environment says otherwise): these are
-15x15 matrices, and idle BLAS threads spinning would only add to the CPU time of both.
+Every timing is the best of N runs (default 5), and each is interleaved with its reference (the full run with
+the fast update against the same run with the textbook update; ours against filterpy's on the same sequence),
+so that a busy machine slows both alike; wall-clock and process CPU time are both shown (on a shared machine
+the CPU time is the steadier of the two). BLAS is held to one thread (unless the environment says otherwise):
+these are 15x15 matrices, and idle BLAS threads spinning would only add to the CPU time of both.
+
+--profile adds what does not depend on the machine's load: function calls per cycle (cProfile's count, numpy's
+methods included) and the functions that take the time.
 """
 import os
 
@@ -14,6 +18,8 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
+import cProfile  # noqa: E402
+import pstats  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path
 
@@ -40,6 +46,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("scenario", nargs="?", default=str(ROOT / "scenarios" / "long_run.toml"))
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--profile", action="store_true", help="calls per cycle and the top functions (cProfile)")
     args = ap.parse_args()
     rec = simulate(load_scenario(args.scenario), seed=0)
     inputs, _ = rec.split_truth()
@@ -66,11 +73,41 @@ def main():
     cycles = int(round(duration * cfg.params.frequency))
     print(f"scenario {Path(args.scenario).name}: {duration:.1f} s of data, {cycles} cycles, "
           f"{len(log.innovations)} updates; best of {args.repeat}")
+    def textbook(self, z, H, R, angle_rows=None, threshold=np.inf, model=None):
+        return self.update_textbook(z, H, R, angle_rows, threshold)
+
+    def run_textbook(c):
+        Ekf.update = textbook
+        try:
+            return EKF.run(inputs, c)
+        finally:
+            Ekf.update = orig_u
+
     for label, c in (("full run (prepare + loop + log)", cfg),
                      ("full run without storing gains", EKF.load_config(None, record_gain=False))):
-        wall, cpu = best_of(lambda: EKF.run(inputs, c), args.repeat)
+        t_fast = t_text = np.array([np.inf, np.inf])
+        for _ in range(args.repeat):      # interleaved with the reference: the same run, textbook update
+            t_fast = np.minimum(t_fast, best_of(lambda: EKF.run(inputs, c), 1))
+            t_text = np.minimum(t_text, best_of(lambda: run_textbook(c), 1))
+        (wall, cpu), (_, cpu_ref) = t_fast, t_text
         print(f"{label}: wall {wall:.3f} s -> {cycles / wall:.0f} cycles/s, {duration / wall:.0f}x real time; "
-              f"CPU {cpu:.3f} s -> {cycles / cpu:.0f} cycles/s, {duration / cpu:.0f}x (target >= 300x)")
+              f"CPU {cpu:.3f} s -> {cycles / cpu:.0f} cycles/s, {duration / cpu:.0f}x (target >= 300x); "
+              f"reference (textbook update) CPU {cpu_ref:.3f} s, {duration / cpu_ref:.0f}x: ratio {cpu_ref / cpu:.2f}x")
+    a, b = EKF.run(inputs, cfg).states, run_textbook(cfg).states
+    print(f"fast vs textbook full run: max |d pose| {np.abs(a.pose - b.pose).max():.2e}, max |d pose_cov| "
+          f"{np.abs(a.pose_cov - b.pose_cov).max():.2e}, max |d twist| {np.abs(a.twist - b.twist).max():.2e}")
+    if args.profile:
+        prof = cProfile.Profile()
+        prof.enable()
+        EKF.run(inputs, cfg)
+        prof.disable()
+        st = pstats.Stats(prof)
+        print(f"profile of one full run: {st.total_calls} function calls, {st.total_calls / cycles:.1f} per cycle; "
+              f"top 12 by own time (cProfile's overhead inflates the times; the counts are exact):")
+        rows = sorted(st.stats.items(), key=lambda kv: -kv[1][2])[:12]
+        for (file, line, fn), (_, ncalls, tottime, cumtime, _) in rows:
+            where = f"{Path(file).name}:{line}({fn})" if line else fn
+            print(f"  {ncalls:8d} calls {ncalls / cycles:6.2f}/cycle  own {tottime:6.3f} s  cum {cumtime:6.3f} s  {where}")
 
     p = cfg.params
     n_p = sum(1 for o in ops if o[0] == "p")

@@ -211,3 +211,20 @@ def test_schedule_is_robot_localization_queue_order():
         if tc > end and not heap:
             break
     assert events.tolist() == [list(o) for o in out] and last == cycles
+
+
+def test_state_buffer_keeps_rows_when_it_grows():
+    from baselines.ekf.node import StateBuffer
+    buf = StateBuffer(3)
+    rows = []
+    for step in range(40):              # small reserves, as a streaming filter asks for a few cycles at a time
+        buf.reserve(step % 3)
+        for _ in range(step % 3):
+            i = buf.n
+            buf.t[i], buf.x[i], buf.P[i] = i, np.full(3, float(i)), np.eye(3) * i
+            buf.n += 1
+            rows.append(i)
+    assert buf.n == len(rows) and len(buf.t) >= buf.n
+    assert buf.t[:buf.n].tolist() == rows
+    assert np.array_equal(buf.x[:buf.n, 0], np.array(rows, float))
+    assert np.array_equal(buf.P[:buf.n, 2, 2], np.array(rows, float))

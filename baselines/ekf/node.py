@@ -968,8 +968,10 @@ class RosFilter:
             j = np.flatnonzero(ev_part == k)
             mi = self.parts[k].measured
             kk = len(mi)
-            yk = np.asarray(rec_y[k])[:, mi]
-            Sk = np.asarray(rec_S[k])[:, mi][:, :, mi]
+            nk, kp = len(j), len(self.parts[k].rows)
+            # one concatenate per buffer (cheaper than np.asarray on a list of small arrays), then the measured rows
+            yk = np.concatenate(rec_y[k]).reshape(nk, kp)[:, mi]
+            Sk = np.concatenate(rec_S[k]).reshape(nk, kp, kp)[:, mi][:, :, mi]
             y[j, :kk] = yk
             S[j, :kk, :kk] = Sk
             dim[j] = kk
@@ -977,7 +979,8 @@ class RosFilter:
             acc_k = np.asarray(rec_acc[k], bool)
             acc[j] = acc_k
             if K is not None and acc_k.any():      # rejected measurements have no gain: their rows stay NaN
-                K[j[acc_k], :, :kk] = np.stack([g for g, a in zip(rec_K[k], acc_k.tolist()) if a])[:, :, mi]
+                gains = rec_K[k] if acc_k.all() else [g for g, a in zip(rec_K[k], acc_k.tolist()) if a]
+                K[j[acc_k], :, :kk] = np.concatenate(gains).reshape(len(gains), self.n, kp)[:, :, mi]
         topics = np.array([part.topic for part in self.parts] or [""], dtype=str)
         var_names = np.array([",".join(np.array(part.variables)[part.measured]) for part in self.parts] or [""],
                              dtype=str)
