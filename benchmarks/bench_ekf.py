@@ -10,7 +10,9 @@ the CPU time is the steadier of the two). BLAS is held to one thread (unless the
 these are 15x15 matrices, and idle BLAS threads spinning would only add to the CPU time of both.
 
 --profile adds what does not depend on the machine's load: function calls per cycle (cProfile's count, numpy's
-methods included) and the functions that take the time.
+methods included) and the functions that take the time. --numba measures the compiled-kernel option
+(benchmarks/ekf_numba_option.py; numba is not a dependency, see there) on the same sequence and on the full run,
+with what it costs a process to start (import, compile or cache load).
 """
 import os
 
@@ -47,6 +49,7 @@ def main():
     ap.add_argument("scenario", nargs="?", default=str(ROOT / "scenarios" / "long_run.toml"))
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--profile", action="store_true", help="calls per cycle and the top functions (cProfile)")
+    ap.add_argument("--numba", action="store_true", help="also measure the compiled-kernel option (needs numba)")
     args = ap.parse_args()
     rec = simulate(load_scenario(args.scenario), seed=0)
     inputs, _ = rec.split_truth()
@@ -151,6 +154,45 @@ def main():
     print(f"same {n_p} predicts + {len(ops) - n_p} updates: ours {t_ours[0]:.3f} s, filterpy {t_ref[0]:.3f} s "
           f"(wall), ratio {t_ref[0] / t_ours[0]:.2f}x; CPU ours {t_ours[1]:.3f} s, filterpy {t_ref[1]:.3f} s, "
           f"ratio {t_ref[1] / t_ours[1]:.2f}x (target >= 2x); final |dx| = {dx:.2e}")
+    if args.numba:
+        numba_option(args, inputs, cfg, duration, run_ours, run_ref)
+
+
+def numba_option(args, inputs, cfg, duration, run_ours, run_ref):
+    """The compiled-kernel option on the same sequence (against ours and filterpy) and on the full run."""
+    c = time.process_time()
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        print("--numba: numba is not installed (pip install --target DIR numba llvmlite; PYTHONPATH=DIR)")
+        return
+    t_import = time.process_time() - c
+    import ekf_numba_option as opt
+    with opt.patched():
+        c = time.process_time()
+        run_ours()                     # the first call compiles the kernels, or loads them from numba's cache
+        t_first = time.process_time() - c
+    t_k = t_o = t_f = np.array([np.inf, np.inf])
+    for _ in range(args.repeat):
+        with opt.patched():
+            t_k = np.minimum(t_k, best_of(run_ours, 1))
+        t_o = np.minimum(t_o, best_of(run_ours, 1))
+        t_f = np.minimum(t_f, best_of(run_ref, 1))
+    with opt.patched():
+        k = run_ours()
+    o = run_ours()
+    print(f"numba option: import {t_import:.2f} s CPU, first call (compile or cache load) {t_first:.2f} s CPU; same "
+          f"sequence CPU kernel {t_k[1]:.3f} s, ours {t_o[1]:.3f} s, filterpy {t_f[1]:.3f} s: kernel vs ours "
+          f"{t_o[1] / t_k[1]:.2f}x, vs filterpy {t_f[1] / t_k[1]:.2f}x; |dx| {np.abs(k.x - o.x).max():.2e}, "
+          f"|dP| {np.abs(k.P - o.P).max():.2e}")
+    t_k = t_o = np.array([np.inf, np.inf])
+    for _ in range(args.repeat):
+        with opt.patched():
+            t_k = np.minimum(t_k, best_of(lambda: EKF.run(inputs, cfg), 1))
+        t_o = np.minimum(t_o, best_of(lambda: EKF.run(inputs, cfg), 1))
+    print(f"numba option, full run: CPU {t_k[1]:.3f} s, {duration / t_k[1]:.0f}x real time (numpy {t_o[1]:.3f} s, "
+          f"{duration / t_o[1]:.0f}x: ratio {t_o[1] / t_k[1]:.2f}x); with a process's import + first call: "
+          f"{duration / (t_k[1] + t_import + t_first):.0f}x")
 
 
 if __name__ == "__main__":
