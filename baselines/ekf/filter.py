@@ -33,6 +33,12 @@ differently, and why it is the same thing:
 - Not done: a reduced state in two_d_mode. With only planar variables fused, the off-plane states stay exactly
   0 and P's planar/off-plane cross terms exactly 0, so the filter splits into two; but both halves' covariances
   are logged, so it would mean two sets of (cheap-flop, same-overhead) calls instead of one, i.e. slower here.
+- Not done either: slices instead of `take` for a contiguous selection (measured: the products on strided views
+  cost more than the copy); a Cholesky solve for K and y' S^-1 y (not tried: by the call count one call of
+  twenty fewer, for a different round-off and a fallback for a non-positive-definite S); a compiled kernel:
+  numba makes the maths about 3x faster, but it is a heavy dependency and a process pays about 0.8 s to import
+  it and load the cached kernels (9 s to compile them the first time); benchmarks/bench_ekf.py --numba
+  measures it (benchmarks/ekf_numba_option.py).
 """
 from __future__ import annotations
 

@@ -23,7 +23,10 @@ push per message (tests/test_streaming.py).
 
 Speed: the per-message work in Python is kept small: the queue is merged vectorised (`queue_order`'s keys) when
 a preparation adds rows, each part's H structure is analysed once (MeasurementModel), and transforms and checks
-are applied per chunk.
+are applied per chunk. The logged states go into preallocated arrays (StateBuffer, written in place), the
+processed events are kept as slices of the queue, and the innovation log is assembled at finish with one
+concatenate per buffer. What is left is the filter maths itself (about 70% of a run: numpy's per-call cost on
+15x15 arrays; benchmarks/bench_ekf.py --profile shows it, --numba measures the compiled-kernel option).
 """
 from __future__ import annotations
 
