@@ -228,3 +228,44 @@ def test_state_buffer_keeps_rows_when_it_grows():
     assert buf.t[:buf.n].tolist() == rows
     assert np.array_equal(buf.x[:buf.n, 0], np.array(rows, float))
     assert np.array_equal(buf.P[:buf.n, 2, 2], np.array(rows, float))
+
+
+def _textbook_update(self, z, H, R, angle_rows=None, threshold=np.inf, model=None):
+    return self.update_textbook(z, H, R, angle_rows, threshold)
+
+
+def _assert_logs_close(fast, ref):
+    assert np.array_equal(fast.states.t, ref.states.t)
+    for f in ("pose", "pose_cov", "twist", "twist_cov", "bias", "bias_cov"):
+        np.testing.assert_allclose(getattr(fast.states, f), getattr(ref.states, f), rtol=0, atol=1e-9, err_msg=f)
+    a, b = fast.innovations, ref.innovations
+    assert np.array_equal(a.t, b.t) and np.array_equal(a.sensor, b.sensor)
+    assert np.array_equal(a.accepted, b.accepted)
+    for f in ("y", "S", "nis", "K"):
+        np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-9, atol=1e-12, err_msg=f)
+    assert list(fast.diagnostics.message) == list(ref.diagnostics.message)
+
+
+@pytest.mark.parametrize("name", ["ekf", "ekf+bias", "ekf+bias-guarded"])
+def test_full_run_fast_update_equals_textbook_update(short, name, monkeypatch):
+    """The whole run (the node's loop, the log) through `update` and through `update_textbook` agree."""
+    from graphfuse import registry
+    est = registry.get(name)
+    fast = registry.run_estimator(name, short, est.load_config(None))
+    monkeypatch.setattr(Ekf, "update", _textbook_update)
+    ref = registry.run_estimator(name, short, est.load_config(None))
+    assert len(fast.states) > 100 and len(fast.innovations) > 1000
+    _assert_logs_close(fast, ref)
+
+
+def test_full_run_fast_update_equals_textbook_update_on_test2(test2_bag, monkeypatch):
+    """The same on robot_localization's own bag and YAML: 3D, pose parts with angle rows, no two_d_mode."""
+    from baselines.ekf import EKF
+    from graphfuse.io.bag import read_bag
+    from graphfuse.registry import run_estimator
+    rec = read_bag(test2_bag)
+    yaml = test2_bag.parent / "test_ekf_localization_node_bag2.yaml"
+    fast = run_estimator("ekf", rec, EKF.load_config(str(yaml)))
+    monkeypatch.setattr(Ekf, "update", _textbook_update)
+    ref = run_estimator("ekf", rec, EKF.load_config(str(yaml)))
+    _assert_logs_close(fast, ref)
