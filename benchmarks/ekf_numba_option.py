@@ -153,22 +153,22 @@ def inverse(S, out):
 def update(x, P, z, cols, Hc, R, angle_rows, threshold, y, S, K):
     """Ekf.update on the columns `cols` H touches (Hc = H[:, cols]), in place: y, S, K are written into the
     given arrays. Returns (nis, status): 1 fused, 0 gated (state untouched), -1 S singular."""
-    n, k = x.shape[0], cols.shape[0]
+    n, m, k = x.shape[0], cols.shape[0], Hc.shape[0]     # state, columns H touches, rows
     L = np.empty((n, k))                        # L = P H'
     for i in range(n):
         for a in range(k):
             s = 0.0
-            for b in range(k):
+            for b in range(m):
                 s += P[i, cols[b]] * Hc[a, b]
             L[i, a] = s
     for a in range(k):
         s = z[a]                                # y = z - H x
-        for b in range(k):
+        for b in range(m):
             s -= Hc[a, b] * x[cols[b]]
         y[a] = s
         for c in range(k):                      # S = H P H' + R
             t = R[a, c]
-            for b in range(k):
+            for b in range(m):
                 t += Hc[a, b] * L[cols[b], c]
             S[a, c] = t
     for a in angle_rows:
@@ -211,9 +211,9 @@ def _predict(self, dt):
 
 def _update(self, z, H, R, angle_rows=None, threshold=math.inf, model=None):
     c, Hc = model if model is not None else MeasurementModel.of(H)
-    k = c.shape[0]
+    k = H.shape[0]
     y, S, K = np.empty(k), np.empty((k, k)), np.empty((self.n, k))
-    nis, status = update(self.x, self.P, np.asarray(z, float), c, _EYE[k] if Hc is None else Hc,
+    nis, status = update(self.x, self.P, np.asarray(z, float), c, _EYE[c.shape[0]] if Hc is None else Hc,
                          np.ascontiguousarray(R, float), _NO_ANGLES if angle_rows is None else angle_rows,
                          float(threshold), y, S, K)
     if status == 1:
