@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import small_gicp
 from scipy.spatial import cKDTree
 
 
@@ -44,7 +45,7 @@ class ScanPoints:
     """A scan as points in its own frame, with the target-side structures (KD-tree, normals) built once."""
     points: np.ndarray                   # (N, 2)
     normals: np.ndarray | None = None    # (N, 2); NaN where no line could be fitted
-    tree: cKDTree | None = None
+    tree: small_gicp.KdTree | None = None   # None for an empty scan (small_gicp cannot index one)
 
     def __len__(self):
         return int(self.points.shape[0])
@@ -93,11 +94,11 @@ def prepare(points: np.ndarray, params: IcpParams | None = None) -> ScanPoints:
     """Build the KD-tree and the local line normals (PCA of the k nearest neighbours) of a target scan."""
     p = params or IcpParams()
     pts = np.asarray(points, float).reshape(-1, 2)
-    tree = cKDTree(pts)
+    tree = small_gicp.KdTree(np.column_stack([pts, np.zeros(len(pts))])) if len(pts) else None
     if len(pts) < 3:                          # nothing to fit a line to: no usable correspondences
         return ScanPoints(pts, normals=np.full((len(pts), 2), np.nan), tree=tree)
     k = min(p.normal_neighbours, len(pts))
-    _, idx = tree.query(pts, k=k)
+    _, idx = cKDTree(pts).query(pts, k=k)
     nb = pts[idx]                                            # (N, k, 2)
     centroid = nb.mean(axis=1)
     d = nb - centroid[:, None, :]
@@ -119,31 +120,60 @@ def _radius(points: np.ndarray) -> float:
     return float(max(np.sqrt(np.mean(np.sum(points ** 2, axis=1))), 0.1))
 
 
-def _correspond(src: np.ndarray, tgt: ScanPoints, pose: np.ndarray, p: IcpParams):
-    R = _rot(pose[2])
-    q = src @ R.T + pose[:2]
-    dist, j = tgt.tree.query(q, k=1, distance_upper_bound=p.max_correspondence)
-    ok = np.isfinite(dist)
-    j = np.where(ok, j, 0)
-    n = tgt.normals[j]
-    ok &= np.isfinite(n[:, 0])
-    return q, j, n, ok
+class _Correspondences:
+    """Nearest target point within the gate of each transformed source point, through small_gicp's KD-tree
+    (exact nearest neighbour, like scipy's cKDTree, at a fraction of its per-query overhead)."""
+
+    def __init__(self, src: np.ndarray, tgt: ScanPoints, gate: float):
+        self.src, self.tgt = src, tgt
+        self.gate2 = gate ** 2          # the comparison cKDTree(distance_upper_bound=gate) makes: d^2 < gate^2
+        self.q3 = np.zeros((len(src), 3))   # small_gicp's points are 3D: the scan plane at z = 0
+        self.nan = np.full((len(src), 2), np.nan)
+
+    def __call__(self, pose: np.ndarray):
+        """(transformed source points q, target indices j, their normals n, mask of accepted pairs)."""
+        R = _rot(pose[2])
+        q = self.src @ R.T + pose[:2]
+        if self.tgt.tree is None:
+            return q, np.zeros(len(q), np.intp), self.nan, np.zeros(len(q), bool)
+        self.q3[:, :2] = q
+        j, d2 = self.tgt.tree.batch_knn_search(self.q3, 1)
+        j = j[:, 0].astype(np.intp)
+        n = self.tgt.normals[j]
+        ok = (d2[:, 0] < self.gate2) & np.isfinite(n[:, 0])
+        return q, j, n, ok
+
+
+def _median(a: np.ndarray) -> float:
+    """np.median of a 1-D array, without its generic-axis overhead (same arithmetic: the mean of the two
+    middle elements of an even count)."""
+    m = a.size
+    h = m // 2
+    if m % 2:
+        return float(np.partition(a, h)[h])
+    part = np.partition(a, (h - 1, h))
+    return float((part[h - 1] + part[h]) / 2.0)
 
 
 def _linear_system(src, q, j, n, ok, tgt: ScanPoints, pose, p: IcpParams):
     """Weighted point-to-line residuals, Jacobian (x, y, theta), Hessian and gradient."""
-    qi, ni, pi = q[ok], n[ok], src[ok]
+    sel = np.flatnonzero(ok)
+    qi, ni, pi = q[sel], n[sel], src[sel]
     # anchored at the nearest target point: the fit's centroid was tried and was biased at wall ends/corners
-    r = np.einsum("ij,ij->i", ni, qi - tgt.points[j[ok]])
+    r = np.einsum("ij,ij->i", ni, qi - tgt.points[j[sel]])
     # d(R p)/d theta = perp(R p): rotate the rotated source point by 90 degrees
     Rp = pi @ _rot(pose[2]).T
-    J = np.column_stack([ni[:, 0], ni[:, 1], ni[:, 0] * -Rp[:, 1] + ni[:, 1] * Rp[:, 0]])
-    mad = 1.4826 * np.median(np.abs(r)) if r.size else 0.0
+    J = np.empty((sel.size, 3))
+    J[:, :2] = ni
+    J[:, 2] = ni[:, 0] * -Rp[:, 1] + ni[:, 1] * Rp[:, 0]
+    a = np.abs(r)
+    mad = 1.4826 * _median(a) if r.size else 0.0
     scale = max(mad, p.min_sigma)
-    a = np.abs(r) / scale
+    a /= scale
     w = np.where(a <= p.huber_k, 1.0, p.huber_k / np.maximum(a, 1e-12))
-    H = (J * w[:, None]).T @ J
-    g = (J * w[:, None]).T @ r
+    Jw = J * w[:, None]
+    H = Jw.T @ J
+    g = Jw.T @ r
     return r, w, J, H, g
 
 
@@ -154,25 +184,15 @@ def _scaled_eig(H: np.ndarray, radius: float):
     return lam, vec, S
 
 
-def icp(source: np.ndarray | ScanPoints, target: ScanPoints, initial=(0.0, 0.0, 0.0),
-        params: IcpParams | None = None) -> IcpResult:
-    """Align `source` points to the prepared `target`, starting from `initial` (x, y, theta)."""
-    p = params or IcpParams()
-    src = source.points if isinstance(source, ScanPoints) else np.asarray(source, float)
-    pose = np.asarray(initial, float).copy()
-    if p.coarse_correspondence > 0:
-        # a loose gate first pulls a far-off guess into the basin; the fine gate then rejects the outliers
-        coarse = IcpParams(**{**p.__dict__, "max_correspondence": p.coarse_correspondence,
-                              "coarse_correspondence": 0.0, "tol_translation": 1e-3, "tol_rotation": 1e-3})
-        first = icp(src, target, pose, coarse)
-        if np.all(np.isfinite(first.pose)):
-            pose = first.pose.copy()
-    radius = _radius(src) if len(src) else 1.0
+def _gauss_newton(src: np.ndarray, target: ScanPoints, pose: np.ndarray, gate: float, tol_translation: float,
+                  tol_rotation: float, radius: float, p: IcpParams):
+    """Iterate correspondences + one Gauss-Newton step until the step is below the tolerances.
+    Returns (pose, iterations, converged, the correspondence search at this gate)."""
+    correspond = _Correspondences(src, target, gate)
     converged = False
     it = 0
-    bad = np.zeros(3, bool)
     for it in range(1, p.max_iterations + 1):
-        q, j, n, ok = _correspond(src, target, pose, p)
+        q, j, n, ok = correspond(pose)
         if ok.sum() < p.min_points:
             break
         r, w, J, H, g = _linear_system(src, q, j, n, ok, target, pose, p)
@@ -184,10 +204,28 @@ def icp(source: np.ndarray | ScanPoints, target: ScanPoints, initial=(0.0, 0.0, 
         step = S @ (vec @ step_s)
         pose += step
         pose[2] = np.arctan2(np.sin(pose[2]), np.cos(pose[2]))
-        if np.hypot(step[0], step[1]) < p.tol_translation and abs(step[2]) < p.tol_rotation:
+        if np.hypot(step[0], step[1]) < tol_translation and abs(step[2]) < tol_rotation:
             converged = True
             break
-    q, j, n, ok = _correspond(src, target, pose, p)
+    return pose, it, converged, correspond
+
+
+def icp(source: np.ndarray | ScanPoints, target: ScanPoints, initial=(0.0, 0.0, 0.0),
+        params: IcpParams | None = None) -> IcpResult:
+    """Align `source` points to the prepared `target`, starting from `initial` (x, y, theta)."""
+    p = params or IcpParams()
+    src = source.points if isinstance(source, ScanPoints) else np.asarray(source, float)
+    pose = np.asarray(initial, float).copy()
+    radius = _radius(src) if len(src) else 1.0
+    if p.coarse_correspondence > 0:
+        # a loose gate first pulls a far-off guess into the basin; the fine gate then rejects the outliers.
+        # Only its pose is used, so it ends at its last step (no covariance at its solution).
+        first, _, _, _ = _gauss_newton(src, target, pose.copy(), p.coarse_correspondence, 1e-3, 1e-3, radius, p)
+        if np.all(np.isfinite(first)):
+            pose = first
+    pose, it, converged, correspond = _gauss_newton(src, target, pose, p.max_correspondence, p.tol_translation,
+                                                    p.tol_rotation, radius, p)
+    q, j, n, ok = correspond(pose)
     n_in = int(ok.sum())
     if n_in < max(p.min_points, 4):
         nan3 = np.full((3, 3), np.nan)
