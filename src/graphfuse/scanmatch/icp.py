@@ -14,11 +14,11 @@ Conventions
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 import small_gicp
-from scipy.spatial import cKDTree
 
 
 @dataclass
@@ -45,7 +45,11 @@ class ScanPoints:
     """A scan as points in its own frame, with the target-side structures (KD-tree, normals) built once."""
     points: np.ndarray                   # (N, 2)
     normals: np.ndarray | None = None    # (N, 2); NaN where no line could be fitted
-    tree: small_gicp.KdTree | None = None   # None for an empty scan (small_gicp cannot index one)
+    # small_gicp's KD-tree over (x, y, 1): the homogeneous points ICP queries with; None for an empty scan
+    tree: small_gicp.KdTree | None = None
+    # (N, 5): n_x, n_y, -n.p (zeros where no line), two free columns: r = (n, -n.p) . (q, 1) (_PointToLine)
+    lines: np.ndarray | None = None
+    has_line: np.ndarray | None = None   # (N,) bool: a normal was fitted
 
     def __len__(self):
         return int(self.points.shape[0])
@@ -93,88 +97,115 @@ def scan_points(ranges, angle_min: float, angle_increment: float, range_min: flo
 def prepare(points: np.ndarray, params: IcpParams | None = None) -> ScanPoints:
     """Build the KD-tree and the local line normals (PCA of the k nearest neighbours) of a target scan."""
     p = params or IcpParams()
-    pts = np.asarray(points, float).reshape(-1, 2)
-    tree = small_gicp.KdTree(np.column_stack([pts, np.zeros(len(pts))])) if len(pts) else None
-    if len(pts) < 3:                          # nothing to fit a line to: no usable correspondences
-        return ScanPoints(pts, normals=np.full((len(pts), 2), np.nan), tree=tree)
-    k = min(p.normal_neighbours, len(pts))
-    _, idx = cKDTree(pts).query(pts, k=k)
-    nb = pts[idx]                                            # (N, k, 2)
-    centroid = nb.mean(axis=1)
-    d = nb - centroid[:, None, :]
-    C = np.einsum("nki,nkj->nij", d, d) / k
-    w, v = np.linalg.eigh(C)                                 # ascending: v[:, :, 0] is the normal
-    normals = v[:, :, 0].copy()
-    # a blob (corner, pole, clutter) has no single line: its point-to-line residual would be meaningless
-    spread = w[:, 0] / np.maximum(w[:, 1], 1e-12)
-    normals[spread > p.max_line_spread] = np.nan
-    return ScanPoints(pts, normals=normals, tree=tree)
-
-
-def _rot(th):
-    c, s = np.cos(th), np.sin(th)
-    return np.array([[c, -s], [s, c]])
+    pts = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 2))
+    n = len(pts)
+    ph = np.ones((n, 3))
+    ph[:, :2] = pts
+    tree = small_gicp.KdTree(ph) if n else None
+    lines = np.zeros((n, 5))
+    if n < 3:                                 # nothing to fit a line to: no usable correspondences
+        blob = np.ones(n, bool)
+    else:
+        idx, _ = tree.batch_knn_search(ph, min(p.normal_neighbours, n))
+        dx, dy = pts[:, 0][idx], pts[:, 1][idx]             # (N, k) neighbourhoods
+        dx -= dx.mean(axis=1, keepdims=True)
+        dy -= dy.mean(axis=1, keepdims=True)
+        sxx, sxy, syy = (np.einsum("ij,ij->i", a, b) for a, b in ((dx, dx), (dx, dy), (dy, dy)))
+        # closed-form eigen-decomposition of each 2x2 scatter: the line runs along the major axis at angle phi
+        half = np.hypot(0.5 * (sxx - syy), sxy)
+        mid = 0.5 * (sxx + syy)
+        # a blob (corner, pole, clutter) has no single line: its point-to-line residual would be meaningless
+        # (eigenvalue ratio of the covariance, scatter / k, with its 1e-12 floor)
+        blob = mid - half > p.max_line_spread * np.maximum(mid + half, 1e-12 * idx.shape[1])
+        phi = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+        np.negative(np.sin(phi), out=lines[:, 0])
+        np.cos(phi, out=lines[:, 1])
+        np.negative(np.einsum("ij,ij->i", lines[:, :2], pts), out=lines[:, 2])
+        lines[blob, :3] = 0.0
+    normals = lines[:, :2].copy()
+    normals[blob] = np.nan
+    return ScanPoints(pts, normals=normals, tree=tree, lines=lines, has_line=~blob)
 
 
 def _radius(points: np.ndarray) -> float:
     return float(max(np.sqrt(np.mean(np.sum(points ** 2, axis=1))), 0.1))
 
 
-class _Correspondences:
-    """Nearest target point within the gate of each transformed source point, through small_gicp's KD-tree
-    (exact nearest neighbour, like scipy's cKDTree, at a fraction of its per-query overhead)."""
+class _PointToLine:
+    """The point-to-line system of one source scan against a prepared target at one correspondence gate, in
+    buffers reused across the Gauss-Newton iterations (at ~150 points numpy's per-call overhead, not the
+    arithmetic, is the cost).
 
-    def __init__(self, src: np.ndarray, tgt: ScanPoints, gate: float):
-        self.src, self.tgt = src, tgt
-        self.gate2 = gate ** 2          # the comparison cKDTree(distance_upper_bound=gate) makes: d^2 < gate^2
-        self.q3 = np.zeros((len(src), 3))   # small_gicp's points are 3D: the scan plane at z = 0
-        self.nan = np.full((len(src), 2), np.nan)
+    Correspondences: the nearest target point of each transformed source point (small_gicp's KD-tree: exact
+    nearest neighbour, like scipy's cKDTree, at a fraction of its per-query overhead), accepted within the
+    gate and where the target point has a line. One 3x3 product moves both the homogeneous source points
+    (p, 1) -> (q, 1) = (R p + t, 1), the KD-tree's queries, and their perpendiculars (perp p, 0) ->
+    (perp(R p), 0) = d(R p)/d theta. With l = (n, -n.p) of the target point, the residual is r = l . (q, 1)
+    and the rotation column of the Jacobian l . (perp(R p), 0): one einsum gives both. Rows are kept for every
+    source point (a rejected pair gets weight 0), which spares gathering the source side."""
 
-    def __call__(self, pose: np.ndarray):
-        """(transformed source points q, target indices j, their normals n, mask of accepted pairs)."""
-        R = _rot(pose[2])
-        q = self.src @ R.T + pose[:2]
+    def __init__(self, X: np.ndarray, tgt: ScanPoints, gate: float):
+        m = len(X) // 2
+        self.X, self.tgt = X, tgt       # X: source_rows(src)
+        # accepted: d^2 < gate^2 (the comparison cKDTree(distance_upper_bound=gate) makes) and a line fitted
+        self.gate2 = np.where(tgt.has_line, gate ** 2, -1.0)
+        self.Y = np.empty((m, 2, 3))
+        self.Yq = self.Y[:, 0]
+        self.T = np.eye(3)
+        self.G = np.zeros((m, 5))       # per source point: n_x, n_y, -n.p, r, d r / d theta
+        self.l, self.rj, self.r = self.G[:, :3], self.G[:, 3:], self.G[:, 3]
+        self.Gw = np.empty((m, 5))
+        self.g2, self.a, self.w = np.empty(m), np.empty(m), np.empty(m)
+        self.ok = np.zeros(m, bool)
+
+    @staticmethod
+    def source_rows(src: np.ndarray) -> np.ndarray:
+        """(2 m, 3): per source point, (p, 1) then (perp p, 0)."""
+        X = np.zeros((len(src), 2, 3))
+        X[:, 0, :2], X[:, 0, 2] = src, 1.0
+        X[:, 1, 0], X[:, 1, 1] = -src[:, 1], src[:, 0]
+        return X.reshape(-1, 3)
+
+    def correspond(self, x: float, y: float, th: float) -> int:
+        """Correspondences and residual rows at pose (x, y, th); returns the number accepted (mask self.ok)."""
+        c, s = math.cos(th), math.sin(th)
+        T = self.T                      # (row vector) @ T = (R v + t w, w) for v = (vx, vy, w)
+        T[0, 0], T[0, 1], T[1, 0], T[1, 1], T[2, 0], T[2, 1] = c, s, -s, c, x, y
+        np.matmul(self.X, T, out=self.Y.reshape(-1, 3))
         if self.tgt.tree is None:
-            return q, np.zeros(len(q), np.intp), self.nan, np.zeros(len(q), bool)
-        self.q3[:, :2] = q
-        j, d2 = self.tgt.tree.batch_knn_search(self.q3, 1)
-        j = j[:, 0].astype(np.intp)
-        n = self.tgt.normals[j]
-        ok = (d2[:, 0] < self.gate2) & np.isfinite(n[:, 0])
-        return q, j, n, ok
+            self.ok[:] = False
+            return 0
+        j, d2 = self.tgt.tree.batch_knn_search(self.Yq, 1)
+        j = j.ravel()
+        np.take(self.tgt.lines, j, axis=0, out=self.G, mode="clip")
+        np.einsum("ij,ikj->ik", self.l, self.Y, out=self.rj)
+        np.take(self.gate2, j, out=self.g2, mode="clip")
+        np.less(d2.ravel(), self.g2, out=self.ok)
+        return int(np.count_nonzero(self.ok))
 
+    def huber_weights(self, p: IcpParams) -> np.ndarray:
+        """Huber weights on the residuals in robust sigmas (1.4826 MAD of the accepted pairs), 0 where rejected."""
+        a, w = self.a, self.w
+        np.abs(self.r, out=a)
+        b = a[self.ok]
+        h = b.size // 2
+        if b.size % 2:                          # np.median's arithmetic without its generic-axis overhead
+            b.partition(h)
+            med = float(b[h])
+        else:
+            b.partition((h - 1, h))
+            med = float((b[h - 1] + b[h]) / 2.0)
+        ks = p.huber_k * max(1.4826 * med, p.min_sigma)
+        np.maximum(a, ks, out=w)
+        np.divide(ks, w, out=w)                 # min(1, k sigma / |r|)
+        np.multiply(w, self.ok, out=w)
+        return w
 
-def _median(a: np.ndarray) -> float:
-    """np.median of a 1-D array, without its generic-axis overhead (same arithmetic: the mean of the two
-    middle elements of an even count)."""
-    m = a.size
-    h = m // 2
-    if m % 2:
-        return float(np.partition(a, h)[h])
-    part = np.partition(a, (h - 1, h))
-    return float((part[h - 1] + part[h]) / 2.0)
-
-
-def _linear_system(src, q, j, n, ok, tgt: ScanPoints, pose, p: IcpParams):
-    """Weighted point-to-line residuals, Jacobian (x, y, theta), Hessian and gradient."""
-    sel = np.flatnonzero(ok)
-    qi, ni, pi = q[sel], n[sel], src[sel]
-    # anchored at the nearest target point: the fit's centroid was tried and was biased at wall ends/corners
-    r = np.einsum("ij,ij->i", ni, qi - tgt.points[j[sel]])
-    # d(R p)/d theta = perp(R p): rotate the rotated source point by 90 degrees
-    Rp = pi @ _rot(pose[2]).T
-    J = np.empty((sel.size, 3))
-    J[:, :2] = ni
-    J[:, 2] = ni[:, 0] * -Rp[:, 1] + ni[:, 1] * Rp[:, 0]
-    a = np.abs(r)
-    mad = 1.4826 * _median(a) if r.size else 0.0
-    scale = max(mad, p.min_sigma)
-    a /= scale
-    w = np.where(a <= p.huber_k, 1.0, p.huber_k / np.maximum(a, 1e-12))
-    Jw = J * w[:, None]
-    H = Jw.T @ J
-    g = Jw.T @ r
-    return r, w, J, H, g
+    def information(self, w: np.ndarray) -> np.ndarray:
+        """G' W G (5x5): the Gauss-Newton Hessian over (x, y, theta) is rows/columns (0, 1, 4), the gradient
+        column 3 (_newton_step)."""
+        np.multiply(self.G, w[:, None], out=self.Gw)
+        return np.dot(self.Gw.T, self.G)
 
 
 def _scaled_eig(H: np.ndarray, radius: float):
@@ -184,30 +215,77 @@ def _scaled_eig(H: np.ndarray, radius: float):
     return lam, vec, S
 
 
-def _gauss_newton(src: np.ndarray, target: ScanPoints, pose: np.ndarray, gate: float, tol_translation: float,
+def _remapped_step(H: np.ndarray, g: np.ndarray, radius: float, p: IcpParams) -> np.ndarray:
+    """Solution remapping: the Gauss-Newton step only along the observable eigen-directions of the
+    radius-scaled Hessian (the rest stays at the guess)."""
+    lam, vec, S = _scaled_eig(H, radius)
+    bad = lam < p.degenerate_ratio * max(lam[-1], 1e-12)
+    gs = vec.T @ (S @ g)
+    step_s = -np.where(bad, 0.0, gs / np.where(bad, 1.0, lam))
+    return S @ (vec @ step_s)
+
+
+def _hessian_gradient(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(H, g) over (x, y, theta) from _PointToLine.information."""
+    i = [0, 1, 4]
+    return M[np.ix_(i, i)], M[i, 3]
+
+
+def _newton_step(M: np.ndarray, radius: float, p: IcpParams):
+    """-H^-1 g in plain floats (a 3x3 in numpy costs more in call overhead than in arithmetic) when no
+    direction is near the degeneracy threshold; otherwise the eigen-decomposition's remapped step.
+    M: _PointToLine.information."""
+    (h00, h01, _, g0, h02), (_, h11, _, g1, h12), _, _, (_, _, _, g2, h22) = M.tolist()
+    u = 1.0 / radius                                # scaled: theta * radius, so that all three are lengths
+    a02, a12, a22, b2 = h02 * u, h12 * u, h22 * u * u, g2 * u
+    # the extreme eigenvalues of the scaled 3x3 (trigonometric closed form for a symmetric matrix)
+    q = (h00 + h11 + a22) / 3.0
+    p1 = h01 * h01 + a02 * a02 + a12 * a12
+    d0, d1, d2 = h00 - q, h11 - q, a22 - q
+    pp = math.sqrt((d0 * d0 + d1 * d1 + d2 * d2 + 2.0 * p1) / 6.0)
+    if p1 > 0.0 and pp > 0.0:
+        det = (d0 * (d1 * d2 - a12 * a12) - h01 * (h01 * d2 - a12 * a02) + a02 * (h01 * a12 - d1 * a02))
+        phi = math.acos(min(max(det / (2.0 * pp ** 3), -1.0), 1.0)) / 3.0
+        hi, lo = q + 2.0 * pp * math.cos(phi), q + 2.0 * pp * math.cos(phi + 2.0 * math.pi / 3.0)
+    else:
+        hi, lo = max(h00, h11, a22), min(h00, h11, a22)
+    # near the threshold the closed form (its acos loses digits where eigenvalues meet) must not decide
+    if lo < p.degenerate_ratio * max(hi, 1e-12) + 1e-6 * abs(hi):
+        H = np.array([[h00, h01, h02], [h01, h11, h12], [h02, h12, h22]])
+        return tuple(_remapped_step(H, np.array([g0, g1, g2]), radius, p).tolist())
+    # Cholesky solve of the scaled system
+    l00 = math.sqrt(h00)
+    l10, l20 = h01 / l00, a02 / l00
+    l11 = math.sqrt(h11 - l10 * l10)
+    l21 = (a12 - l20 * l10) / l11
+    l22 = math.sqrt(a22 - l20 * l20 - l21 * l21)
+    z0 = g0 / l00
+    z1 = (g1 - l10 * z0) / l11
+    z2 = (b2 - l20 * z0 - l21 * z1) / l22
+    x2 = z2 / l22
+    x1 = (z1 - l21 * x2) / l11
+    x0 = (z0 - l10 * x1 - l20 * x2) / l00
+    return -x0, -x1, -x2 * u
+
+
+def _gauss_newton(X: np.ndarray, target: ScanPoints, pose: np.ndarray, gate: float, tol_translation: float,
                   tol_rotation: float, radius: float, p: IcpParams):
-    """Iterate correspondences + one Gauss-Newton step until the step is below the tolerances.
-    Returns (pose, iterations, converged, the correspondence search at this gate)."""
-    correspond = _Correspondences(src, target, gate)
+    """Iterate correspondences + one Gauss-Newton step until the step is below the tolerances (X: the source
+    rows of _PointToLine). Returns (pose, iterations, converged, the _PointToLine at this gate)."""
+    system = _PointToLine(X, target, gate)
+    x, y, th = (float(v) for v in pose)
     converged = False
     it = 0
     for it in range(1, p.max_iterations + 1):
-        q, j, n, ok = correspond(pose)
-        if ok.sum() < p.min_points:
+        if system.correspond(x, y, th) < p.min_points:
             break
-        r, w, J, H, g = _linear_system(src, q, j, n, ok, target, pose, p)
-        lam, vec, S = _scaled_eig(H, radius)
-        bad = lam < p.degenerate_ratio * max(lam[-1], 1e-12)
-        # solution remapping: step only along the observable eigen-directions (the rest stays at the guess)
-        gs = vec.T @ (S @ g)
-        step_s = -np.where(bad, 0.0, gs / np.where(bad, 1.0, lam))
-        step = S @ (vec @ step_s)
-        pose += step
-        pose[2] = np.arctan2(np.sin(pose[2]), np.cos(pose[2]))
-        if np.hypot(step[0], step[1]) < tol_translation and abs(step[2]) < tol_rotation:
+        sx, sy, sth = _newton_step(system.information(system.huber_weights(p)), radius, p)
+        x, y, th = x + sx, y + sy, th + sth
+        th = math.atan2(math.sin(th), math.cos(th))
+        if math.hypot(sx, sy) < tol_translation and abs(sth) < tol_rotation:
             converged = True
             break
-    return pose, it, converged, correspond
+    return np.array([x, y, th]), it, converged, system
 
 
 def icp(source: np.ndarray | ScanPoints, target: ScanPoints, initial=(0.0, 0.0, 0.0),
@@ -217,21 +295,23 @@ def icp(source: np.ndarray | ScanPoints, target: ScanPoints, initial=(0.0, 0.0, 
     src = source.points if isinstance(source, ScanPoints) else np.asarray(source, float)
     pose = np.asarray(initial, float).copy()
     radius = _radius(src) if len(src) else 1.0
+    X = _PointToLine.source_rows(src)
     if p.coarse_correspondence > 0:
         # a loose gate first pulls a far-off guess into the basin; the fine gate then rejects the outliers.
         # Only its pose is used, so it ends at its last step (no covariance at its solution).
-        first, _, _, _ = _gauss_newton(src, target, pose.copy(), p.coarse_correspondence, 1e-3, 1e-3, radius, p)
+        first, _, _, _ = _gauss_newton(X, target, pose, p.coarse_correspondence, 1e-3, 1e-3, radius, p)
         if np.all(np.isfinite(first)):
             pose = first
-    pose, it, converged, correspond = _gauss_newton(src, target, pose, p.max_correspondence, p.tol_translation,
+    pose, it, converged, system = _gauss_newton(X, target, pose, p.max_correspondence, p.tol_translation,
                                                     p.tol_rotation, radius, p)
-    q, j, n, ok = correspond(pose)
-    n_in = int(ok.sum())
+    n_in = system.correspond(*pose.tolist())
     if n_in < max(p.min_points, 4):
         nan3 = np.full((3, 3), np.nan)
         return IcpResult(pose, nan3, nan3, np.nan, n_in / max(len(src), 1), np.nan, n_in, it, False,
                          np.full(3, np.nan), nan3, True, [])
-    r, w, J, H, g = _linear_system(src, q, j, n, ok, target, pose, p)
+    w = system.huber_weights(p)
+    H, _ = _hessian_gradient(system.information(w))
+    r, w = system.r[system.ok], w[system.ok]
     sigma = max(float(np.sqrt(np.sum(w * r * r) / max(np.sum(w) - 3.0, 1.0))), p.min_sigma)
     cov, lam, vec, bad, dirs = hessian_covariance(H, sigma, radius, p)
     return IcpResult(pose, cov, H, sigma, n_in / len(src), float(np.sqrt(np.mean(r * r))), n_in, it, converged,
