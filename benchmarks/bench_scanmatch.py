@@ -3,7 +3,7 @@ per-closure update latency and the real-time factor of the full smoother-scan on
 without scan matching (and of the EKF fed the same increments), ATE before/after each closure, and a plot
 of the online position sigma collapsing at the closures. Prints numbers and ratios (not part of the tests).
 
-    .venv/bin/python benchmarks/bench_scanmatch.py [--plot closure_sigma.png] [--small-gicp]
+    .venv/bin/python benchmarks/bench_scanmatch.py [--plot closure_sigma.png] [--small-gicp] [--repeat N] [--intel-only]
 """
 from __future__ import annotations
 
@@ -25,7 +25,35 @@ ROOT = Path(__file__).resolve().parents[1]
 INTEL = ROOT.parent / "shared" / "data" / "carmen" / "intel-corrected.log.gz"
 
 
-def intel(small_gicp: bool):
+def _pose_of(T: np.ndarray) -> np.ndarray:
+    return np.array([T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])])
+
+
+def _T3(p) -> np.ndarray:
+    c, s = np.cos(p[2]), np.sin(p[2])
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:2, 3] = p[:2]
+    return T
+
+
+def _extrude(p) -> np.ndarray:     # a flat scan has no 3D normals: stack it at three heights (vertical walls)
+    return np.vstack([np.column_stack([p, np.full(len(p), z)]) for z in (-0.3, 0.0, 0.3)])
+
+
+def _errors(ref: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    return np.array([np.hypot(*between(r, q)[:2]) for r, q in zip(ref, poses)])
+
+
+def _accuracy(err: np.ndarray) -> str:
+    return (f"median {np.median(err) * 100:.2f} cm, p90 {np.percentile(err, 90) * 100:.1f} cm, "
+            f"{np.mean(err < 0.05) * 100:.0f}% < 5 cm")
+
+
+def intel(small_gicp: bool, repeat: int):
+    """Scan i+1 against scan i, all 909 pairs. CPU time (process_time) per match, best of `repeat` passes; with
+    --small-gicp each pair is matched by ours and by small_gicp in turn (interleaved, so that both see the same
+    machine load) and the ratio of the two rates is printed."""
     if not INTEL.exists():
         print(f"intel: {INTEL} absent, skipped")
         return
@@ -34,53 +62,47 @@ def intel(small_gicp: bool):
     ref = np.array([between(log.pose[i], log.pose[i + 1]) for i in range(len(log) - 1)])
     rng = np.random.default_rng(2024)
     noise = rng.standard_normal(ref.shape) * [0.10, 0.10, np.radians(3.0)]
-    for label, guess in (("odometry guess (10 cm, 3 deg noise)", ref + noise), ("identity guess", np.zeros_like(ref))):
-        params = IcpParams(coarse_correspondence=1.5)
-        err, deg = np.empty(len(ref)), 0
-        t = time.perf_counter()
-        for i in range(len(ref)):
-            res = icp(pts[i + 1], prepare(pts[i]), guess[i], params)
-            e = between(ref[i], res.pose)
-            err[i] = np.hypot(e[0], e[1])
-            deg += res.degenerate
-        dt = (time.perf_counter() - t) / len(ref)
-        print(f"intel ICP, {label}: median {np.median(err) * 100:.2f} cm, p90 "
-              f"{np.percentile(err, 90) * 100:.1f} cm, {np.mean(err < 0.05) * 100:.0f}% < 5 cm, "
-              f"{dt * 1e3:.2f} ms/match ({1 / dt:.0f} matches/s, KD-tree + normals included), "
-              f"{deg} degenerate of {len(ref)}")
+    params = IcpParams(coarse_correspondence=1.5)
+    n = len(ref)
+    sg = None
     if small_gicp:
         import small_gicp as sg
-
-        def T3(p):
-            c, s = np.cos(p[2]), np.sin(p[2])
-            T = np.eye(4)
-            T[:2, :2] = [[c, -s], [s, c]]
-            T[:2, 3] = p[:2]
-            return T
-
-        def extrude(p):     # a flat scan has no 3D normals: stack it at three heights (vertical walls)
-            return np.vstack([np.column_stack([p, np.full(len(p), z)]) for z in (-0.3, 0.0, 0.3)])
-
-        err = np.empty(len(ref))
-        t = time.perf_counter()
-        for i in range(len(ref)):
-            r = sg.align(extrude(pts[i]), extrude(pts[i + 1]), T3(ref[i] + noise[i]), registration_type="GICP",
-                         downsampling_resolution=0.05, max_correspondence_distance=0.5, num_threads=1,
-                         max_iterations=40)
-            T = r.T_target_source
-            e = between(ref[i], np.array([T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])]))
-            err[i] = np.hypot(e[0], e[1])
-        dt = (time.perf_counter() - t) / len(ref)
-        print(f"intel small_gicp GICP (extruded), odometry guess: median {np.median(err) * 100:.2f} cm, p90 "
-              f"{np.percentile(err, 90) * 100:.1f} cm, {dt * 1e3:.2f} ms/match ({1 / dt:.0f} matches/s)")
+    for label, guess in (("odometry guess (10 cm, 3 deg noise)", ref + noise), ("identity guess", np.zeros_like(ref))):
+        ours_s, theirs_s = np.inf, np.inf
+        poses, sg_poses, deg = np.empty((n, 3)), np.empty((n, 3)), 0
+        interleave = sg is not None and label.startswith("odometry")
+        for _ in range(repeat):
+            t_ours = t_theirs = 0.0
+            for i in range(n):
+                t = time.process_time()
+                res = icp(pts[i + 1], prepare(pts[i]), guess[i], params)     # KD-tree + normals included
+                t_ours += time.process_time() - t
+                poses[i] = res.pose
+                deg += res.degenerate
+                if interleave:
+                    t = time.process_time()     # the conversion to its 3D clouds included, like our prepare
+                    r = sg.align(_extrude(pts[i]), _extrude(pts[i + 1]), _T3(guess[i]), registration_type="GICP",
+                                 downsampling_resolution=0.05, max_correspondence_distance=0.5, num_threads=1,
+                                 max_iterations=40)
+                    t_theirs += time.process_time() - t
+                    sg_poses[i] = _pose_of(r.T_target_source)
+            ours_s, theirs_s = min(ours_s, t_ours), min(theirs_s, t_theirs)
+        dt = ours_s / n
+        print(f"intel ICP, {label}: {_accuracy(_errors(ref, poses))}, {dt * 1e3:.2f} ms/match CPU "
+              f"({1 / dt:.0f} matches/s, KD-tree + normals included, best of {repeat}), {deg // repeat} degenerate of {n}")
+        if interleave:
+            ds = theirs_s / n
+            print(f"intel small_gicp GICP (extruded), {label}: {_accuracy(_errors(ref, sg_poses))}, "
+                  f"{ds * 1e3:.2f} ms/match CPU ({1 / ds:.0f} matches/s, same run, interleaved)")
+            print(f"intel matching rate, ours / small_gicp: {ds / dt:.2f}x ({'faster' if dt < ds else 'slower'})")
 
 
 def sim_matches(rec):
     inputs, _ = rec.split_truth()
-    t = time.perf_counter()
+    t = time.process_time()
     _, _, res = match_consecutive(inputs)
-    dt = (time.perf_counter() - t) / len(res)
-    print(f"loop, 360-beam consecutive scans: {dt * 1e3:.2f} ms/match ({1 / dt:.0f} matches/s), "
+    dt = (time.process_time() - t) / len(res)
+    print(f"loop, 360-beam consecutive scans: {dt * 1e3:.2f} ms/match CPU ({1 / dt:.0f} matches/s), "
           f"mean {np.mean([r.iterations for r in res]):.1f} iterations")
 
 
@@ -147,9 +169,13 @@ def smoother(rec, plot: str | None):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--plot", default=None, help="PNG path for the covariance-collapse plot")
-    ap.add_argument("--small-gicp", action="store_true", help="also time small_gicp (pip install small_gicp==1.0.1)")
+    ap.add_argument("--small-gicp", action="store_true", help="also time small_gicp's own GICP, interleaved with ours")
+    ap.add_argument("--repeat", type=int, default=3, help="Intel timing passes (best of)")
+    ap.add_argument("--intel-only", action="store_true", help="only the Intel matching figures")
     a = ap.parse_args()
-    intel(a.small_gicp)
+    intel(a.small_gicp, a.repeat)
+    if a.intel_only:
+        return
     rec = simulate(load_scenario(ROOT / "scenarios" / "loop.toml"))
     sim_matches(rec)
     smoother(rec, a.plot)

@@ -132,8 +132,8 @@ def _radius(points: np.ndarray) -> float:
 
 
 class _PointToLine:
-    """The point-to-line system of one source scan against a prepared target at one correspondence gate, in
-    buffers reused across the Gauss-Newton iterations (at ~150 points numpy's per-call overhead, not the
+    """The point-to-line system of one source scan against a prepared target, in buffers reused across the
+    Gauss-Newton iterations and passes (at ~150 points numpy's per-call overhead, not the
     arithmetic, is the cost).
 
     Correspondences: the nearest target point of each transformed source point (small_gicp's KD-tree: exact
@@ -144,11 +144,14 @@ class _PointToLine:
     and the rotation column of the Jacobian l . (perp(R p), 0): one einsum gives both. Rows are kept for every
     source point (a rejected pair gets weight 0), which spares gathering the source side."""
 
-    def __init__(self, X: np.ndarray, tgt: ScanPoints, gate: float):
-        m = len(X) // 2
-        self.X, self.tgt = X, tgt       # X: source_rows(src)
-        # accepted: d^2 < gate^2 (the comparison cKDTree(distance_upper_bound=gate) makes) and a line fitted
-        self.gate2 = np.where(tgt.has_line, gate ** 2, -1.0)
+    def __init__(self, src: np.ndarray, tgt: ScanPoints):
+        m = len(src)
+        self.tgt = tgt
+        X = np.zeros((m, 2, 3))         # per source point: (p, 1) and (perp p, 0)
+        X[:, 0, :2], X[:, 0, 2] = src, 1.0
+        X[:, 1, 0], X[:, 1, 1] = -src[:, 1], src[:, 0]
+        self.X = X.reshape(-1, 3)
+        self.gate2 = np.empty(len(tgt))
         self.Y = np.empty((m, 2, 3))
         self.Yq = self.Y[:, 0]
         self.T = np.eye(3)
@@ -158,13 +161,10 @@ class _PointToLine:
         self.g2, self.a, self.w = np.empty(m), np.empty(m), np.empty(m)
         self.ok = np.zeros(m, bool)
 
-    @staticmethod
-    def source_rows(src: np.ndarray) -> np.ndarray:
-        """(2 m, 3): per source point, (p, 1) then (perp p, 0)."""
-        X = np.zeros((len(src), 2, 3))
-        X[:, 0, :2], X[:, 0, 2] = src, 1.0
-        X[:, 1, 0], X[:, 1, 1] = -src[:, 1], src[:, 0]
-        return X.reshape(-1, 3)
+    def set_gate(self, gate: float) -> None:
+        # accepted: d^2 < gate^2 (the comparison cKDTree(distance_upper_bound=gate) makes) and a line fitted
+        if self.tgt.has_line is not None:
+            np.copyto(self.gate2, np.where(self.tgt.has_line, gate ** 2, -1.0))
 
     def correspond(self, x: float, y: float, th: float) -> int:
         """Correspondences and residual rows at pose (x, y, th); returns the number accepted (mask self.ok)."""
@@ -177,9 +177,9 @@ class _PointToLine:
             return 0
         j, d2 = self.tgt.tree.batch_knn_search(self.Yq, 1)
         j = j.ravel()
-        np.take(self.tgt.lines, j, axis=0, out=self.G, mode="clip")
+        self.tgt.lines.take(j, axis=0, out=self.G, mode="clip")      # (indices are valid: no bounds check)
         np.einsum("ij,ikj->ik", self.l, self.Y, out=self.rj)
-        np.take(self.gate2, j, out=self.g2, mode="clip")
+        self.gate2.take(j, out=self.g2, mode="clip")
         np.less(d2.ravel(), self.g2, out=self.ok)
         return int(np.count_nonzero(self.ok))
 
@@ -268,11 +268,11 @@ def _newton_step(M: np.ndarray, radius: float, p: IcpParams):
     return -x0, -x1, -x2 * u
 
 
-def _gauss_newton(X: np.ndarray, target: ScanPoints, pose: np.ndarray, gate: float, tol_translation: float,
+def _gauss_newton(system: _PointToLine, pose: np.ndarray, gate: float, tol_translation: float,
                   tol_rotation: float, radius: float, p: IcpParams):
-    """Iterate correspondences + one Gauss-Newton step until the step is below the tolerances (X: the source
-    rows of _PointToLine). Returns (pose, iterations, converged, the _PointToLine at this gate)."""
-    system = _PointToLine(X, target, gate)
+    """Iterate correspondences + one Gauss-Newton step until the step is below the tolerances.
+    Returns (pose, iterations, converged)."""
+    system.set_gate(gate)
     x, y, th = (float(v) for v in pose)
     converged = False
     it = 0
@@ -285,7 +285,7 @@ def _gauss_newton(X: np.ndarray, target: ScanPoints, pose: np.ndarray, gate: flo
         if math.hypot(sx, sy) < tol_translation and abs(sth) < tol_rotation:
             converged = True
             break
-    return np.array([x, y, th]), it, converged, system
+    return np.array([x, y, th]), it, converged
 
 
 def icp(source: np.ndarray | ScanPoints, target: ScanPoints, initial=(0.0, 0.0, 0.0),
@@ -295,15 +295,15 @@ def icp(source: np.ndarray | ScanPoints, target: ScanPoints, initial=(0.0, 0.0, 
     src = source.points if isinstance(source, ScanPoints) else np.asarray(source, float)
     pose = np.asarray(initial, float).copy()
     radius = _radius(src) if len(src) else 1.0
-    X = _PointToLine.source_rows(src)
+    system = _PointToLine(src, target)
     if p.coarse_correspondence > 0:
         # a loose gate first pulls a far-off guess into the basin; the fine gate then rejects the outliers.
         # Only its pose is used, so it ends at its last step (no covariance at its solution).
-        first, _, _, _ = _gauss_newton(X, target, pose, p.coarse_correspondence, 1e-3, 1e-3, radius, p)
+        first, _, _ = _gauss_newton(system, pose, p.coarse_correspondence, 1e-3, 1e-3, radius, p)
         if np.all(np.isfinite(first)):
             pose = first
-    pose, it, converged, system = _gauss_newton(X, target, pose, p.max_correspondence, p.tol_translation,
-                                                    p.tol_rotation, radius, p)
+    pose, it, converged = _gauss_newton(system, pose, p.max_correspondence, p.tol_translation, p.tol_rotation,
+                                        radius, p)
     n_in = system.correspond(*pose.tolist())
     if n_in < max(p.min_points, 4):
         nan3 = np.full((3, 3), np.nan)
