@@ -158,3 +158,69 @@ def test_scan_match_topic_on_loop_and_corridor(simulated):
     corridor = scan_match_topic(simulated("corridor").split_truth()[0])
     # along the corridor the scans say nothing: vx must not claim to know it
     assert np.median(np.sqrt(corridor["twist_covariance"][:, 0, 0])) > 10.0
+
+
+def test_empty_and_tiny_scans_give_a_failed_match_not_a_crash():
+    """small_gicp cannot index an empty cloud: prepare keeps no tree for it, and ICP reports no inliers."""
+    rng = np.random.default_rng(8)
+    room = pts(ranges_at(world("loop"), np.array([0.5, -1.0, 0.3])))
+    for n in (0, 1, 2, 3):
+        res = icp(room, prepare(rng.normal(size=(n, 2))))
+        assert res.n_inliers == 0 and not res.converged and np.all(np.isnan(res.cov)), n
+    res = icp(np.zeros((0, 2)), prepare(room))
+    assert res.n_inliers == 0 and res.fitness == 0.0 and not res.converged
+
+
+def _reference_icp(src, tgt_pts, initial, p):
+    """The matcher written plainly (scipy cKDTree, np.median, numpy eigh per step), as it was before it was
+    made fast: the fast one must find the same correspondences and so the same answer."""
+    from scipy.spatial import cKDTree
+    tree = cKDTree(tgt_pts)
+    _, idx = tree.query(tgt_pts, k=p.normal_neighbours)
+    d = tgt_pts[idx] - tgt_pts[idx].mean(axis=1)[:, None, :]
+    w, v = np.linalg.eigh(np.einsum("nki,nkj->nij", d, d) / idx.shape[1])
+    normals = v[:, :, 0].copy()
+    normals[w[:, 0] / np.maximum(w[:, 1], 1e-12) > p.max_line_spread] = np.nan
+    radius = max(np.sqrt(np.mean(np.sum(src ** 2, axis=1))), 0.1)
+    S = np.diag([1.0, 1.0, 1.0 / radius])
+
+    def system(pose):
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        Rp = src @ np.array([[c, -s], [s, c]]).T
+        dist, j = tree.query(Rp + pose[:2], k=1, distance_upper_bound=p.max_correspondence)
+        ok = np.isfinite(dist)
+        ok[ok] &= np.isfinite(normals[j[ok], 0])
+        n, Rp = normals[j[ok]], Rp[ok]
+        r = np.einsum("ij,ij->i", n, Rp + pose[:2] - tgt_pts[j[ok]])
+        J = np.column_stack([n, n[:, 1] * Rp[:, 0] - n[:, 0] * Rp[:, 1]])
+        a = np.abs(r) / max(1.4826 * np.median(np.abs(r)), p.min_sigma)
+        wt = np.where(a <= p.huber_k, 1.0, p.huber_k / a)
+        return (J * wt[:, None]).T @ J, (J * wt[:, None]).T @ r, int(ok.sum())
+
+    pose = np.asarray(initial, float).copy()
+    for it in range(1, p.max_iterations + 1):
+        H, g, _ = system(pose)
+        lam, vec = np.linalg.eigh(S @ H @ S)
+        bad = lam < p.degenerate_ratio * lam[-1]
+        step = -S @ vec @ np.where(bad, 0.0, (vec.T @ S @ g) / np.where(bad, 1.0, lam))
+        pose += step
+        pose[2] = np.arctan2(np.sin(pose[2]), np.cos(pose[2]))
+        if np.hypot(step[0], step[1]) < p.tol_translation and abs(step[2]) < p.tol_rotation:
+            break
+    return pose, it, system(pose)[2]
+
+
+def test_fast_matcher_agrees_with_the_plain_reference():
+    """Ten simulated scan pairs (range noise, so no distance ties): same iterations and inliers, same pose to
+    1e-9, as the plainly written matcher."""
+    rng = np.random.default_rng(12)
+    W = world("loop")
+    p = IcpParams()
+    for _ in range(10):
+        pa = np.array([rng.uniform(-2.0, 8.0), rng.uniform(-1.5, 0.0), rng.uniform(-np.pi, np.pi)])
+        rel = np.array([rng.uniform(0.0, 0.15), rng.uniform(-0.03, 0.03), rng.uniform(-0.1, 0.1)])
+        a, b = pts(ranges_at(W, pa, rng, 0.01)), pts(ranges_at(W, compose(pa, rel), rng, 0.01))
+        res = icp(b, prepare(a), (0.0, 0.0, 0.0), p)
+        pose, iterations, n_inliers = _reference_icp(b, a, (0.0, 0.0, 0.0), p)
+        assert res.iterations == iterations and res.n_inliers == n_inliers
+        assert np.max(np.abs(res.pose - pose)) < 1e-9, res.pose - pose

@@ -322,14 +322,15 @@ def hessian_covariance(H: np.ndarray, sigma: float, radius: float, params: IcpPa
     """sigma^2 H^-1, with every unobservable eigen-direction given `degenerate_sigma` instead of a false
     (tiny or negative) variance. Returns (cov, eigenvalues, eigenvectors, degenerate mask, directions)."""
     p = params or IcpParams()
-    lam, vec, S = _scaled_eig(H, radius)
+    s = np.array([1.0, 1.0, 1.0 / radius])          # S = diag(s): theta * radius is a length
+    ss = np.outer(s, s)                             # S X S = X * ss for a diagonal S
+    lam, vec = np.linalg.eigh(H * ss)
     bad = lam < p.degenerate_ratio * max(lam[-1], 1e-12)
     info = np.where(bad, 1.0 / p.degenerate_sigma ** 2, lam / (p.covariance_scale * sigma ** 2))
-    cov_s = vec @ np.diag(1.0 / info) @ vec.T
-    cov = S @ cov_s @ S
+    cov = ((vec / info) @ vec.T) * ss
     dirs = []
     for i in np.flatnonzero(bad):
-        d = S @ vec[:, i]
+        d = s * vec[:, i]
         dirs.append(d / np.linalg.norm(d))
     return cov, lam, vec, bad, dirs
 
