@@ -171,6 +171,17 @@ def test_empty_and_tiny_scans_give_a_failed_match_not_a_crash():
     assert res.n_inliers == 0 and res.fitness == 0.0 and not res.converged
 
 
+def test_a_prepared_scan_survives_pickling():
+    """small_gicp's KD-tree does not pickle; ScanPoints rebuilds it, and the match is the same."""
+    import pickle
+    rng = np.random.default_rng(9)
+    W = world("loop")
+    pa = np.array([0.5, -1.0, 0.3])
+    a, b = pts(ranges_at(W, pa, rng, 0.01)), pts(ranges_at(W, compose(pa, [0.08, 0.0, 0.02]), rng, 0.01))
+    target = prepare(a)
+    assert np.array_equal(icp(b, pickle.loads(pickle.dumps(target))).pose, icp(b, target).pose)
+
+
 def _reference_icp(src, tgt_pts, initial, p):
     """The matcher written plainly (scipy cKDTree, np.median, numpy eigh per step), as it was before it was
     made fast: the fast one must find the same correspondences and so the same answer."""

@@ -54,6 +54,22 @@ class ScanPoints:
     def __len__(self):
         return int(self.points.shape[0])
 
+    # small_gicp's KD-tree does not pickle: it is rebuilt from the points (a process pool may ship a target)
+    def __getstate__(self):
+        return {**self.__dict__, "tree": None}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        if self.tree is None and len(self.points):
+            self.tree = _kd_tree(self.points)
+
+
+def _kd_tree(pts: np.ndarray) -> small_gicp.KdTree:
+    """small_gicp's KD-tree over (x, y, 1), the homogeneous points ICP queries with."""
+    ph = np.ones((len(pts), 3))
+    ph[:, :2] = pts
+    return small_gicp.KdTree(ph)
+
 
 @dataclass
 class IcpResult:
@@ -99,13 +115,13 @@ def prepare(points: np.ndarray, params: IcpParams | None = None) -> ScanPoints:
     p = params or IcpParams()
     pts = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 2))
     n = len(pts)
-    ph = np.ones((n, 3))
-    ph[:, :2] = pts
-    tree = small_gicp.KdTree(ph) if n else None
+    tree = _kd_tree(pts) if n else None
     lines = np.zeros((n, 5))
     if n < 3:                                 # nothing to fit a line to: no usable correspondences
         blob = np.ones(n, bool)
     else:
+        ph = np.ones((n, 3))
+        ph[:, :2] = pts
         idx, _ = tree.batch_knn_search(ph, min(p.normal_neighbours, n))
         dx, dy = pts[:, 0][idx], pts[:, 1][idx]             # (N, k) neighbourhoods
         dx -= dx.mean(axis=1, keepdims=True)
