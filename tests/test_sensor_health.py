@@ -82,6 +82,37 @@ def test_dropout_is_quarantined_when_stale_and_readmitted_after_passing_again():
     assert len(s) == 1 and s[0] == [q[0].t_ns, q[1].t_ns]
 
 
+def test_rows_fed_ahead_give_the_same_decisions_as_rows_fed_in_step():
+    """The same drive with a dropout, every row fed before the first advance: the stale quarantine and the
+    re-admission come at the same times (each test reads only rows stamped up to its evaluation time)."""
+    in_step = drive(monitor(), 30.0, imu_gap=(12.0, 22.0))
+
+    class Recorder:          # collects the drive's rows, advances nothing
+        def __init__(self):
+            self.calls = []
+
+        def wheel_rows(self, *a):
+            self.calls.append(("wheel_rows", a))
+
+        def imu_rows(self, *a):
+            self.calls.append(("imu_rows", a))
+
+        def advance(self, t_ns):
+            self.calls.append(("advance", (t_ns,)))
+
+    rec = drive(Recorder(), 30.0, imu_gap=(12.0, 22.0))
+    ahead = monitor()
+    for name, a in rec.calls:
+        if name != "advance":
+            getattr(ahead, name)(*a)
+    for name, a in rec.calls:
+        if name == "advance":
+            ahead.advance(*a)
+    assert [(e.t_ns, e.sensor, e.action, e.test) for e in ahead.events] == \
+        [(e.t_ns, e.sensor, e.action, e.test) for e in in_step.events]
+    assert ("quarantine", I, "stale") in actions(ahead)
+
+
 def test_windowed_nis_isolates_a_third_sensor_but_not_one_of_the_yaw_rate_pair():
     cfg = HealthConfig(enabled=True, window_s=1.0)
     h = SensorHealth(cfg, W, I, others=["/gps"])

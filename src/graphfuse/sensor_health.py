@@ -124,7 +124,8 @@ class HealthEvent:
 class _Sensor:
     name: str
     role: str                                     # wheel | imu | other
-    last_ns: int | None = None
+    last_ns: int | None = None                    # newest message stamped at or before the last evaluation
+    ahead: list = field(default_factory=list)      # stamps fed beyond it (arrays and single ints), not yet reached
     quarantined_at: int | None = None             # quarantine start, None when admitted
     passing_since: int | None = None              # all tests passed continuously since (while quarantined)
     nis: deque = field(default_factory=deque)     # (t_ns, nis, dof)
@@ -184,9 +185,9 @@ class _Series:
 class SensorHealth:
     """The monitor of one run. Feed it raw base-frame rows (`wheel_rows`, `imu_rows`) as they arrive and each
     innovation as it is computed (`innovation`); call `advance(t)` before deciding whether to fuse a
-    measurement stamped t (`admitted`). Feed rows no further ahead than the next `advance`: the windows take
-    only rows stamped up to the evaluation time, but the stale test reads the newest stamp fed (the EKF feeds
-    each message as it fuses it, the smoother each keyframe interval before advancing to its end)."""
+    measurement stamped t (`admitted`). Every test takes only rows stamped at or before the evaluation time, so
+    rows may be fed ahead of `advance` (the EKF feeds each message as it fuses it, the smoother each keyframe
+    interval before advancing to its end, a batch caller everything at once) and the decisions stay the same."""
 
     def __init__(self, cfg: HealthConfig, wheel: str | None = None, imu: str | None = None, others=(),
                  origin_ns: int | None = None):
@@ -213,8 +214,7 @@ class SensorHealth:
     def _seen(self, name: str | None, t_ns: np.ndarray) -> None:
         if name in self.sensors and len(t_ns):
             s = self.sensors[name]
-            t_max = int(np.max(t_ns))
-            s.last_ns = t_max if s.last_ns is None else max(s.last_ns, t_max)
+            s.ahead.append(np.asarray(t_ns, np.int64))
             t_min = int(np.min(t_ns))
             self.t_first = t_min if self.t_first is None else min(self.t_first, t_min)
 
@@ -244,7 +244,7 @@ class SensorHealth:
         s = self.sensors.get(name)
         if s is not None:
             t_ns = int(t_ns)
-            s.last_ns = t_ns if s.last_ns is None or t_ns > s.last_ns else s.last_ns
+            s.ahead.append(t_ns)
             if self.t_first is None or t_ns < self.t_first:
                 self.t_first = t_ns
 
@@ -331,6 +331,19 @@ class SensorHealth:
             self._next += self._step
         self.t_last = t_ns if self.t_last is None else max(self.t_last, t_ns)
 
+    @staticmethod
+    def _reach(s: _Sensor, t: int) -> None:
+        """last_ns: the newest stamp at or before t, whatever was fed beyond it (the stale test stays causal)."""
+        if not s.ahead:
+            return
+        fed = np.concatenate([np.atleast_1d(np.asarray(a, np.int64)) for a in s.ahead])
+        reached = fed[fed <= t]
+        if reached.size:
+            newest = int(reached.max())
+            s.last_ns = newest if s.last_ns is None else max(s.last_ns, newest)
+        rest = fed[fed > t]
+        s.ahead = [rest] if rest.size else []
+
     def _event(self, t: int, s: _Sensor, action: str, test: str, stat: float, bound: float, msg: str) -> None:
         self.events.append(HealthEvent(int(t), s.name, action, test, float(stat), float(bound), msg))
 
@@ -339,6 +352,7 @@ class SensorHealth:
         fails: dict[str, list[tuple]] = {n: [] for n in self.sensors}       # name -> [(test, stat, bound, msg)]
         alarms: list[tuple] = []
         for s in self.sensors.values():
+            self._reach(s, t)
             if s.last_ns is not None and t - s.last_ns > cfg.stale_s * 1e9:
                 fails[s.name].append(("stale", (t - s.last_ns) * 1e-9, cfg.stale_s,
                                       f"no message for {(t - s.last_ns) * 1e-9:.2f} s (> {cfg.stale_s:g} s)"))
