@@ -118,3 +118,17 @@ def test_guarded_smoother_dropout_readmission_and_streaming(sts):
     est = registry.stream_estimator(GUARDED, rec.copy(), cfg)
     inputs, _ = rec.split_truth()
     assert_same_log(batch, stream_recording(est, inputs, 50_000_000, started=True)[0])
+
+
+def test_guarded_scan_smoother_feeds_the_scan_as_a_third_yaw_rate_and_raises_nothing_on_nominal_loop():
+    """smoother-scan with the monitor on, nominal loop: the laser is a monitored sensor (its scan-match yaw
+    rates are the sign test's third witness), and nothing is quarantined or alarmed; the estimate is the
+    unguarded one, number for number."""
+    from tests.conftest import _simulated
+    rec = _simulated("loop", None)
+    est = registry.get("smoother-scan")
+    plain, guarded = run(est, rec.copy()), run(est, rec.copy(), **{"guard.enabled": True})
+    roles = {n: s["role"] for n, s in guarded.meta["health"]["sensors"].items()}
+    assert "scan" in roles.values(), roles
+    assert health_events(guarded) == []
+    assert np.array_equal(plain.states.pose, guarded.states.pose)

@@ -5,18 +5,21 @@ import pytest
 from graphfuse.errors import GraphfuseError
 from graphfuse.sensor_health import GRAVITY, HealthConfig, SensorHealth
 
-W, I = "/wheel/odom", "/imu/data"
+W, I, S = "/wheel/odom", "/imu/data", "/scan"
 T0 = 1_000_000_000_000
 
 
 def drive(health, seconds, *, gyro_sign=1.0, accel_z=GRAVITY, v=1.0, rate=None, imu_gap=None, seed=0,
-          wheel_gap=None):
-    """A rover at speed v turning at rate(t), wheels 50 Hz and IMU 100 Hz, fed and advanced every 20 ms."""
+          wheel_gap=None, scan_sign=None):
+    """A rover at speed v turning at rate(t), wheels 50 Hz and IMU 100 Hz, fed and advanced every 20 ms; with
+    `scan_sign`, scan-match yaw rates at 10 Hz (times that sign)."""
     rng = np.random.default_rng(seed)
     rate = rate or (lambda t: 0.4 * np.sin(0.5 * t))
     for step in range(int(seconds * 50)):
         t = step / 50.0
         t_ns = T0 + int(t * 1e9)
+        if scan_sign is not None and step % 5 == 4:       # the match over the last 0.1 s, stamped at its middle
+            health.scan_rows(T0 + int((t - 0.05) * 1e9), scan_sign * rate(t - 0.05) + 0.01 * rng.standard_normal())
         if not (wheel_gap and wheel_gap[0] <= t < wheel_gap[1]):
             health.wheel_rows(t_ns, v, rate(t) + 0.01 * rng.standard_normal())
         for half in (0.0, 0.01):
@@ -68,6 +71,31 @@ def test_turning_on_the_spot_cannot_tell_which_yaw_rate_is_wrong():
     assert [a for a in actions(h) if a[0] == "quarantine"] == []
     assert ("alarm", I, "yaw-sign") in actions(h)
     assert h.admitted(W) and h.admitted(I)
+
+
+def scan_monitor():
+    return SensorHealth(HealthConfig(enabled=True), W, I, scan=S)
+
+
+def test_a_scan_decides_which_yaw_rate_is_wrong_on_the_spot():
+    """Turning on the spot with the gyro reversed: no centripetal acceleration to tell, but the scan matcher's yaw
+    increments side with the wheels, so the gyro is quarantined; with the wheels reversed, the wheels are."""
+    h = drive(scan_monitor(), 20.0, gyro_sign=-1.0, v=0.0, scan_sign=1.0)
+    q = [e for e in h.events if e.action == "quarantine"]
+    assert q and (q[0].sensor, q[0].test) == (I, "yaw-sign") and "scan" in q[0].message, actions(h)
+    assert h.admitted(W) and h.admitted(S)
+    h = drive(scan_monitor(), 20.0, gyro_sign=-1.0, v=0.0, scan_sign=-1.0)    # gyro and scan agree: the wheels
+    q = [e for e in h.events if e.action == "quarantine"]
+    assert q and (q[0].sensor, q[0].test) == (W, "yaw-sign"), actions(h)
+    assert h.admitted(I) and h.admitted(S)
+
+
+def test_a_reversed_scan_is_quarantined_and_an_honest_one_raises_nothing():
+    h = drive(scan_monitor(), 30.0, scan_sign=-1.0)
+    q = [e for e in h.events if e.action == "quarantine"]
+    assert [(e.sensor, e.test) for e in q] == [(S, "scan-sign")], actions(h)
+    assert "upside down" in q[0].message and h.admitted(W) and h.admitted(I)
+    assert drive(scan_monitor(), 60.0, scan_sign=1.0).events == []
 
 
 def test_dropout_is_quarantined_when_stale_and_readmitted_after_passing_again():

@@ -15,7 +15,11 @@ stamped at or before the evaluation time (causal: the same in a batch run and a 
     a correlation through the origin below `sign_correlation` is a sign disagreement (a wheel yaw rate the gyro
     does not see at all, as a skidding robot's, is not). The culprit is the yaw source the IMU's centripetal
     acceleration does not confirm (a_y = v w on a rover turning at speed v): its correlations with v w_gyro and
-    v w_wheel, beyond +-0.5. Without a clear culprit it is an alarm only.
+    v w_wheel, beyond +-0.5. A scan matcher's yaw increments (`scan_rows`), when given, are a third witness
+    and decide first: the yaw rate the scan contradicts (beyond +-0.5) is the culprit, on the spot too, where
+    there is no centripetal acceleration. Without a clear culprit it is an alarm only.
+  - *scan-sign*: scan-match yaw increments against both others while those two agree: a correlation below
+    `sign_correlation` with each quarantines the laser (mounted upside down, or a wrong frame).
   - *stale*: no message for `stale_s`.
 
 A sensor that fails a test that isolates it is quarantined (the estimator stops fusing it, keeps computing its
@@ -190,19 +194,20 @@ class SensorHealth:
     interval before advancing to its end, a batch caller everything at once) and the decisions stay the same."""
 
     def __init__(self, cfg: HealthConfig, wheel: str | None = None, imu: str | None = None, others=(),
-                 origin_ns: int | None = None):
+                 origin_ns: int | None = None, scan: str | None = None):
         """`origin_ns`: the tests run at origin + n step_s (e.g. a smoother's keyframe times); default the first
-        message's stamp."""
+        message's stamp. `scan`: a laser whose scan-match yaw increments (`scan_rows`) are a third yaw rate."""
         self.cfg = cfg
         self.origin_ns = origin_ns
         self.sensors: dict[str, _Sensor] = {}
-        for name, role in ((wheel, "wheel"), (imu, "imu"), *((o, "other") for o in others)):
+        for name, role in ((wheel, "wheel"), (imu, "imu"), (scan, "scan"), *((o, "other") for o in others)):
             if name is not None and name not in self.sensors:
                 self.sensors[name] = _Sensor(name, role)
-        self.wheel, self.imu = wheel, imu
+        self.wheel, self.imu, self.scan = wheel, imu, scan
         keep = int((max(cfg.sign_window_s, cfg.gravity_window_s) + 1.0) * 1e9)
         self._wheel = _Series(2, keep)    # v forward, yaw rate
         self._imu = _Series(6, keep)      # gyro xyz, specific force xyz
+        self._scan = _Series(1, keep)     # scan-match yaw rate
         self._step = int(round(cfg.step_s * 1e9))
         self._next: int | None = None     # the next evaluation time
         self._nis_bound: dict[int, float] = {}
@@ -229,6 +234,12 @@ class SensorHealth:
         t_ns = np.atleast_1d(t_ns)
         self._seen(self.imu, t_ns)
         self._imu.add(t_ns, np.column_stack([np.atleast_2d(gyro), np.atleast_2d(specific_force)]))
+
+    def scan_rows(self, t_ns, yaw_rate) -> None:
+        """Scan-match yaw increments over their interval / its length (rad/s), stamped at the interval's middle."""
+        t_ns = np.atleast_1d(np.asarray(t_ns, np.int64))
+        self._seen(self.scan, t_ns)
+        self._scan.add(t_ns, np.atleast_1d(np.asarray(yaw_rate, float)))
 
     def wheel_row(self, t_ns: int, v_forward: float, yaw_rate: float) -> None:
         """One wheel odometry message (wheel_rows for one row, without the array overhead)."""
@@ -286,8 +297,27 @@ class SensorHealth:
             return None
         return f[2] / norm, self.cfg.gravity_min_cos
 
-    def _sign_test(self, t: int) -> tuple[float, float, str | None] | None:
-        """(correlation, bound, culprit or None) of wheel yaw rate vs gyro z, both on the gyro's stamps."""
+    def _scan_witness(self, lo: int, t: int, t_i: np.ndarray, gz: np.ndarray, w_wheel: np.ndarray):
+        """(scan vs gyro, scan vs wheels) correlations through the origin at the scan rows in (lo, t], the others
+        interpolated there (t_i: seconds after lo); None without a scan turning at sign_min_rate RMS."""
+        if self.scan not in self.sensors:
+            return None
+        ts, xs = self._scan.arrays()
+        ws = _window(ts, lo, t)
+        t_s = (ts[ws] - lo) * 1e-9
+        keep = (t_s >= t_i[0]) & (t_s <= t_i[-1])
+        if keep.sum() < 5:
+            return None
+        w_scan = xs[ws][keep, 0]
+        if float(np.sqrt(np.mean(w_scan ** 2))) < self.cfg.sign_min_rate:
+            return None
+        t_s = t_s[keep]
+        c_g, c_w = _cosine(w_scan, np.interp(t_s, t_i, gz)), _cosine(w_scan, np.interp(t_s, t_i, w_wheel))
+        return (c_g, c_w) if math.isfinite(c_g) and math.isfinite(c_w) else None
+
+    def _sign_test(self, t: int) -> tuple[float, float, str | None, str, tuple | None] | None:
+        """(correlation, bound, culprit or None, the witness that named it, the scan's correlations with gyro and
+        wheels or None) of wheel yaw rate vs gyro z, both on the gyro's stamps."""
         tw, xw = self._wheel.arrays()
         ti, xi = self._imu.arrays()
         lo = t - int(self.cfg.sign_window_s * 1e9)
@@ -306,8 +336,16 @@ class SensorHealth:
         if min(float(np.sqrt(np.mean(w_wheel ** 2))), float(np.sqrt(np.mean(gz ** 2)))) < self.cfg.sign_min_rate:
             return None
         c = _cosine(w_wheel, gz)
+        scan = self._scan_witness(lo, t, t_i, gz, w_wheel)
         if not math.isfinite(c) or c >= self.cfg.sign_correlation:
-            return (c, self.cfg.sign_correlation, None) if math.isfinite(c) else None
+            return (c, self.cfg.sign_correlation, None, "", scan) if math.isfinite(c) else None
+        # A third yaw rate (the scan matcher's) sides with one of the two: the other is wrong, even on the spot
+        if scan is not None:
+            c_g, c_w = scan
+            if c_w > 0.5 and c_g < -0.5:
+                return c, self.cfg.sign_correlation, self.imu, f"the scan's yaw increments (correlation {c_w:+.2f})", scan
+            if c_g > 0.5 and c_w < -0.5:
+                return c, self.cfg.sign_correlation, self.wheel, f"the scan's yaw increments (correlation {c_g:+.2f})", scan
         # Which yaw rate does the centripetal acceleration (a_y = v w) confirm?
         c_gyro, c_wheel = _cosine(ay, v * gz), _cosine(ay, v * w_wheel)
         culprit = None
@@ -317,7 +355,7 @@ class SensorHealth:
                 culprit = self.imu
             elif c_wheel < -0.5 and c_gyro > 0.5:
                 culprit = self.wheel
-        return c, self.cfg.sign_correlation, culprit or ""
+        return c, self.cfg.sign_correlation, culprit or "", "the centripetal acceleration", scan
 
     # ---------------------------------------------------------------- evaluation
     def advance(self, t_ns: int) -> None:
@@ -364,8 +402,14 @@ class SensorHealth:
                                         f"flipped or the mount is wrong"))
         if self.imu in self.sensors and self.wheel in self.sensors:
             sg = self._sign_test(t)
+            if sg is not None and sg[2] is None and sg[4] is not None and max(sg[4]) < sg[1]:
+                c_g, c_w = sg[4]
+                fails[self.scan].append(("scan-sign", max(sg[4]), sg[1], f"scan-match yaw increments disagree in "
+                                         f"sign with both the gyro ({c_g:+.2f}) and the wheels ({c_w:+.2f}), which "
+                                         f"agree ({sg[0]:+.2f}): the laser is mounted upside down or its frame is "
+                                         f"wrong"))
             if sg is not None and sg[2] is not None:
-                c, bound, culprit = sg
+                c, bound, culprit, witness, _ = sg
                 msg = (f"wheel and gyro yaw rates disagree in sign (correlation {c:+.2f} < {bound:g})")
                 out = [n for n in (self.wheel, self.imu) if not self.admitted(n)]
                 if not culprit and len(out) == 1:
@@ -373,11 +417,10 @@ class SensorHealth:
                     fails[out[0]].append(("yaw-sign", c, bound, msg))
                 elif culprit:
                     other = self.wheel if culprit == self.imu else self.imu
-                    fails[culprit].append(("yaw-sign", c, bound, msg + f"; the centripetal acceleration sides "
-                                                                   f"with {other}"))
+                    fails[culprit].append(("yaw-sign", c, bound, msg + f"; {witness} side with {other}"))
                 else:
                     alarms.append((self.imu, "yaw-sign", c, bound, msg + "; the centripetal acceleration cannot "
-                                   "tell which is wrong: neither is quarantined"))
+                                   "tell which is wrong (and no scan sides with either): neither is quarantined"))
         nis_fail = {}
         for s in self.sensors.values():
             r = self._nis_test(s, t)

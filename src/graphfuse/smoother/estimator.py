@@ -142,10 +142,11 @@ class RoverSmoother:
         self.Backend = BACKENDS[cfg["solver"]["kind"]]
         self.backend = None
         self.R_bi = self.imu.body_T_imu[:3, :3] if self.imu else np.eye(3)
-        self.health = SensorHealth(cfg["_guard"], self.odom_name if self.wheel else None,
-                                   self.imu_name if self.imu else None, origin_ns=self.stamp_ns(self.t_start)) \
-            if cfg["_guard"].enabled else None
         self._sources(inputs, tf, extra_sources)
+        self.health = SensorHealth(cfg["_guard"], self.odom_name if self.wheel else None,
+                                   self.imu_name if self.imu else None, origin_ns=self.stamp_ns(self.t_start),
+                                   scan=self.scans.name if self.scans is not None else None) \
+            if cfg["_guard"].enabled else None
 
     # -- set-up -----------------------------------------------------------------------------------------------
     def _sources(self, inputs, tf, extra_sources) -> None:

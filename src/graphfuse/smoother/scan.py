@@ -192,6 +192,10 @@ class ScanMatch:
                                       f"{res.fitness:.2f}, {res.n_inliers} inliers); {self.stats['failed']} so far")
             return
         # a degenerate (corridor) match: tight yaw floor plus a term for ICP's turn bias (config.py)
+        if self.sm.health is not None:      # the scan's yaw rate, a third witness of the yaw-rate sign test
+            self.sm.health.scan_rows(self.sm.stamp_ns(s.b - 0.5 * (k - i) * s.dt), res.pose[2] / ((k - i) * s.dt))
+            if scans.name in s.quarantined:
+                return
         yaw_floor, per_rad = ((sc["degenerate_min_sigma_yaw"], sc["degenerate_sigma_yaw_per_rad"])
                               if res.degenerate else (sc["min_sigma_yaw"], 0.0))
         cov6 = factors.scan_covariance6(res.pose, res.cov, sc["min_sigma_xy"], yaw_floor, per_rad)
