@@ -144,3 +144,14 @@ def test_push_contract(simulated):
     with pytest.raises(GraphfuseError, match="ground truth|evaluation-only"):
         truth = next(n for n in rec.topics if n.startswith("/ground_truth/"))
         est.push(truth, rec[truth].select(np.array([0])))
+
+
+def test_streamed_time_offset_waits_for_the_shifted_wheel_data(simulated):
+    """smoother+td with the IMU stamps 60 ms early: the wheel data are shifted by a negative td0, so a keyframe
+    waits for the odometry 60 ms past it; streamed per message it is still the batch run."""
+    rec = apply_faults(simulated("straight_turn_straight"), ["time-offset imu=-0.060"])
+    cfg = registry.get("smoother+td").load_config(None, **DENSITIES)
+    batch = registry.run_estimator("smoother+td", rec, cfg)
+    assert batch.meta["time_offset"]["data_shift_s"] < -0.03, batch.meta["time_offset"]["data_shift_s"]
+    log, _ = streamed("smoother+td", rec, cfg)
+    assert_same_log(batch, log)

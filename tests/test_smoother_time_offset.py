@@ -7,7 +7,7 @@ import pytest
 
 from graphfuse import registry
 from graphfuse.faults import apply_faults
-from graphfuse.smoother.time_offset import shifted_residual, twist_residual
+from graphfuse.smoother.time_offset import shifted_residual
 
 
 def _numerical(f, P, i, eps=1e-6):
@@ -39,16 +39,16 @@ def test_shifted_factor_jacobians_match_numerical(seed):
     assert np.allclose(shifted_residual(*P, 0.0, z, dt), gtsam.Pose3.Logmap(z.between(P[1].between(P[2]))))
 
 
-def test_twist_data_factor_jacobians_match_numerical():
-    rng = np.random.default_rng(5)
-    P = [gtsam.Pose3.Expmap(rng.normal(size=6) * 0.5) for _ in range(2)]
-    z = gtsam.Pose3.Expmap(rng.normal(size=6) * 0.3)
-    xa, xb, td, dt = rng.normal(size=6) * 0.2, rng.normal(size=6) * 0.2, 0.07, 0.1
-    r, *H = twist_residual(*P, td, z, dt, xa, xb, jacobians=True)
-    for i in range(2):
-        assert np.abs(_numerical(lambda Q: twist_residual(*Q, td, z, dt, xa, xb), P, i) - H[i]).max() < 1e-7
-    num_d = (twist_residual(*P, td + 1e-6, z, dt, xa, xb) - twist_residual(*P, td - 1e-6, z, dt, xa, xb)) / 2e-6
-    assert np.abs(num_d - H[2][:, 0]).max() < 1e-7
+def test_shifted_data_leave_the_remainder_to_the_model():
+    """Wheel data shifted by td0: the factor models d = td - td0 only (td0 = td gives the plain residual)."""
+    rng = np.random.default_rng(7)
+    P = [gtsam.Pose3.Expmap(rng.normal(size=6) * 0.5) for _ in range(3)]
+    z, dt = gtsam.Pose3.Expmap(rng.normal(size=6) * 0.3), 0.1
+    assert np.allclose(shifted_residual(*P, 0.13, z, dt, td0=0.1), shifted_residual(*P, 0.03, z, dt))
+    assert np.allclose(shifted_residual(*P, 0.1, z, dt, td0=0.1), gtsam.Pose3.Logmap(z.between(P[1].between(P[2]))))
+    _, *H = shifted_residual(*P, 0.13, z, dt, jacobians=True, td0=0.1)
+    num_d = (shifted_residual(*P, 0.13 + 1e-6, z, dt, td0=0.1) - shifted_residual(*P, 0.13 - 1e-6, z, dt, td0=0.1)) / 2e-6
+    assert np.abs(num_d - H[3][:, 0]).max() < 1e-7
 
 
 def test_off_by_default(simulated):
@@ -66,3 +66,22 @@ def test_batch_recovers_a_100ms_imu_offset(simulated):
     assert abs(to["final_s"] - 0.1) < 0.015 and abs(to["final_s"] - 0.1) < 4 * to["sigma_s"], to
     nom = registry.run_estimator("smoother-batch", rec, cfg).meta["time_offset"]
     assert abs(nom["final_s"]) < 3 * nom["sigma_s"] and nom["sigma_s"] < 0.01, nom
+
+
+def test_isam2_restamps_and_moves_by_the_injected_offset(simulated):
+    """smoother+td (iSAM2) on straight_turn_straight: the +100 ms bag moves the estimate by 100 ms from the same
+    seed's nominal one within 1.5 ms (the same noise; the first-order model alone moved it by 95 ms), the wheel
+    data end shifted by the estimate (re-stamped, within restamp_step and 2 sigma), and each re-stamp is a
+    diagnostic."""
+    rec = simulated("straight_turn_straight")
+    bad = apply_faults(rec.copy(), ["time-offset imu=+0.100"])
+    cfg = registry.get("smoother+td").load_config(None)
+    log = registry.run_estimator("smoother+td", bad, cfg)
+    to = log.meta["time_offset"]
+    nom = registry.run_estimator("smoother+td", rec, cfg).meta["time_offset"]
+    assert abs((to["final_s"] - nom["final_s"]) - 0.1) < 0.0015, (to["final_s"], nom["final_s"])
+    assert abs(to["final_s"] - 0.1) < 3 * to["sigma_s"] and to["sigma_s"] < 0.005, to
+    assert to["restamps"] and to["remeasured_factors"] > 0
+    assert abs(to["data_shift_s"] - to["final_s"]) <= max(cfg["time_offset"]["restamp_step"], 2 * to["sigma_s"])
+    said = [m for m in log.diagnostics.message if "re-stamp" in str(m)]
+    assert len(said) == len(to["restamps"])

@@ -51,10 +51,11 @@ class Isam2Backend:
         self.gtsam_s += time.perf_counter() - t
         return out
 
-    def update(self, graph, values, stamps, remove=()) -> list[int]:
-        """Add factors and new variables (stamps: key -> seconds); returns the new factors' indices."""
+    def update(self, graph, values, stamps, remove=(), relinearize=False) -> list[int]:
+        """Add factors and new variables (stamps: key -> seconds); returns the new factors' indices. `relinearize`:
+        check every variable's delta in this update, whatever relinearizeSkip says."""
         t = time.perf_counter()
-        res = self._timed(self.isam.update, graph, values, list(remove))
+        res = self._timed(self.isam.update, graph, values, list(remove), None, None, None, relinearize)
         self.update_s.append(time.perf_counter() - t)
         return list(res.getNewFactorsIndices())
 
@@ -101,7 +102,7 @@ class FixedLagBackend(Isam2Backend):
         self.leaving: dict[int, tuple] = {}
         self.next_out = k0
 
-    def update(self, graph, values, stamps, remove=()) -> list[int]:
+    def update(self, graph, values, stamps, remove=(), relinearize=False) -> list[int]:
         t = time.perf_counter()
         self._timed(self.isam.update, graph, values, stamps, list(remove))
         self.update_s.append(time.perf_counter() - t)
@@ -159,7 +160,9 @@ class BatchBackend:
         self.gtsam_s = 0.0
         self.update_s: list[float] = []
 
-    def update(self, graph, values, stamps, remove=()) -> list[int]:
+    def update(self, graph, values, stamps, remove=(), relinearize=False) -> list[int]:
+        for i in remove:                # replaced by another factor (the time offset's re-measured wheel factors)
+            self.graph.remove(i)
         first = self.graph.size()
         self.graph.push_back(graph)
         self.values.insert(values)

@@ -178,15 +178,18 @@ SCHEMA = {
                                  "(smoother/time_offset.py); td > 0: IMU stamps late relative to the odometry"),
         "prior_sigma": F(0.1, min=1e-6, max=10.0, help="s: prior on td around 0 (after a reset: around the last "
                                                        "estimate)"),
-        "max": F(0.5, min=1e-3, max=10.0, help="s: |td| beyond it is reported (WARN): the first-order model "
-                                               "(twist over one keyframe interval) no longer holds"),
+        "max": F(0.5, min=1e-3, max=10.0, help="s: |td| beyond it is reported (WARN) and the wheel data are not "
+                                               "shifted by it: a clock that far off is a fault to fix"),
         "relinearize_threshold": F(0.002, min=1e-6, max=1.0, help="s: iSAM2 relinearizes td when it moved by more "
                                                                    "(every wheel factor holds td: keep it coarse)"),
         "pose_relinearize_threshold": F(3e-4, min=1e-7, max=10.0, help="rad (and 10x in m): iSAM2 relinearizes "
                                         "a pose that moved by more, while td is estimated (td's Jacobian is the "
                                         "poses' twist: at the initial guess it biases td)"),
-        "relinearize_skip": I(1, min=1, max=1000, help="iSAM2 relinearization check every N updates while td is "
+        "relinearize_skip": I(5, min=1, max=1000, help="iSAM2 relinearization check every N updates while td is "
                                                        "estimated (the smaller of this and solver.relinearize_skip)"),
+        "restamp_step": F(0.002, min=1e-5, max=1.0, help="s: the wheel data are shifted again by the estimate when "
+                          "it moved by more than this and 2 sigma from the shift in use (iSAM2; the factors made "
+                          "with another shift are measured again)"),
         "settle_sigma": F(0.005, min=1e-6, max=1.0, help="s: td's marginal sigma below which it counts as settled "
                                                           "(an OK diagnostic, once)"),
         "output_clock": S("odom", choices=("odom", "imu"), help="clock of the logged poses: odom shifts each "

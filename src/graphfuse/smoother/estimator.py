@@ -439,9 +439,10 @@ class RoverSmoother:
         stamps, remove = {X(k): s.b, V(k): s.b, B(k): s.b}, []
         if self.time_offset is not None:
             stamps[TD_KEY] = s.b          # fixed-lag: re-stamped every keyframe, never marginalised
-            remove = self.time_offset.take_refresh(s.graph)     # older twist factors, rebuilt (time_offset.py)
+            remove = self.time_offset.take_refresh(s.graph)     # wheel factors measured again (time_offset.py)
         try:
-            new_indices = self.backend.update(s.graph, values, stamps, remove)
+            # re-measured factors: relinearize now, or they meet td's linearization point of before the re-stamp
+            new_indices = self.backend.update(s.graph, values, stamps, remove, relinearize=bool(remove))
             pose, vel, bias = self.backend.pose(k), self.backend.velocity(k), self.backend.bias(k)
             td = self.backend.vector(TD_KEY)[0] if self.time_offset is not None else None
         except RuntimeError as e:      # e.g. IndeterminateLinearSystem on absurd input: never a traceback
@@ -455,7 +456,7 @@ class RoverSmoother:
             return
         self.nav, self.bias = gtsam.NavState(pose, vel), bias
         if self.time_offset is not None:
-            self.time_offset.solved(k, pose, td, self.backend, new_indices)
+            self.time_offset.solved(k, pose, td, new_indices)
 
     def log_online(self, k: int, t_kf: float) -> None:
         if self.backend.online and (k % self.every == 0 or k == self.n_kf - 1 or k == self.backend.k0):
@@ -474,6 +475,7 @@ class RoverSmoother:
             self.states.add(self.stamp_ns(t_kf), *entry, self.omega_body(t_kf, self.bias))
         else:                           # the pose at t_kf on the odometry's clock (time_offset.output_clock)
             to.record(self.stamp_ns(t_kf), t_kf, getattr(self, "td_sigma", None), self.diagnose)
+            to.restamp(t_kf, self.diagnose, self.backend.removes_factors)
             shifted = to.output(to.poses.get(k - 1) if k > self.backend.k0 else None, self.nav.pose())
             t_w = t_kf + (to.value if to.c["output_clock"] == "odom" else 0.0)
             self.states.add(self.stamp_ns(t_kf), shifted, *entry[1:], self.omega_body(t_w, self.bias))

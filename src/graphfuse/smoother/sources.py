@@ -185,32 +185,23 @@ class WheelOdometry:
         if not self.fused["vyaw"]:        # skid steer: the wheels' yaw rate is not evidence; bend by the IMU's
             yaw_rate = (wrap_angle(s.pred.pose().rotation().yaw() - s.nav_prev.pose().rotation().yaw()) / s.dt
                         if s.pred is not None else 0.0)
-        delta, P, covered = integrate_twist(self.w, s.a, s.b, timeout, yaw_rate)
+        shift = self.td.shift() if self.td is not None else 0.0      # the time offset's re-stamping (time_offset.py)
+        delta, P, covered = integrate_twist(self.w, s.a - shift, s.b - shift, timeout, yaw_rate)
         out = self.topic in s.quarantined
         ok = covered >= COVERED * s.dt and any(self.fused.values()) and not out
         if ok:
-            if not self.fused["vx"]:
-                delta[0] = 0.0
-            if not self.fused["vy"]:
-                delta[1] = 0.0
-            dz, z_var = 0.0, None
-            if self.vz:
-                dz, z_var, zc = vertical_travel(self.w, s.a, s.b, timeout)
-                z_var = z_var if zc >= COVERED * s.dt else None
-            fused = tuple(n for n, v in (("x", "vx"), ("y", "vy"), ("yaw", "vyaw")) if self.fused[v])
-            cov6 = factors.wheel_covariance6(delta, P, self.cfg, fused, z_var)
-            wf = factors.wheel_factor(s.k, delta, dz, cov6, self.cfg)
+            wf, s.wheel = self._twist_factor(s.k, s.a - shift, s.b - shift, yaw_rate, (delta, P, covered))
             measured = wf.measured()
             if self.td is not None:
-                wf = self.td.wrap(s, wf)
+                wf = self.td.wrap(s, wf, lambda td0, k=s.k, a=s.a, b=s.b:
+                                  self._twist_factor(k, a - td0, b - td0, yaw_rate)[0])
             s.graph.add(wf)
-            s.wheel = (delta, P, cov6, z_var is not None)
             if s.online:                                   # batch has no insertion-time estimate
-                self._innovation(s, wf, cov6, imu)
+                self._innovation(s, wf, s.wheel[2], imu)
             if s.pred is None:
                 s.pose_guess = s.nav_prev.pose().compose(measured)
         if self.sel.pose and not out:
-            self._pose_increment(s, P if ok else None)
+            self._pose_increment(s, P if ok else None, shift)
         if self.was_ok and not ok and self.topic:
             self.gap_start = s.a
             why = "quarantined by the health monitor" if out else "missing"
@@ -220,21 +211,50 @@ class WheelOdometry:
             self.gap_start = None
         self.was_ok = ok
 
-    def _pose_increment(self, s: Step, P_twist) -> None:
-        inc = pose_increment(self.w, s.a, s.b, self.cfg["wheel"]["timeout"])
-        if inc is None:
+    def _twist_factor(self, k: int, a: float, b: float, yaw_rate, integrated=None):
+        """The plain wheel factor of keyframe step k from the twists over (a, b], and (delta, P, cov6, has vz);
+        (None, None) when they cover less than COVERED of it. `integrated`: integrate_twist's result, if known."""
+        timeout = self.cfg["wheel"]["timeout"]
+        delta, P, covered = integrated if integrated is not None else integrate_twist(self.w, a, b, timeout, yaw_rate)
+        if covered < COVERED * (b - a):
+            return None, None
+        if not self.fused["vx"]:
+            delta[0] = 0.0
+        if not self.fused["vy"]:
+            delta[1] = 0.0
+        dz, z_var = 0.0, None
+        if self.vz:
+            dz, z_var, zc = vertical_travel(self.w, a, b, timeout)
+            z_var = z_var if zc >= COVERED * (b - a) else None
+        fused = tuple(n for n, v in (("x", "vx"), ("y", "vy"), ("yaw", "vyaw")) if self.fused[v])
+        cov6 = factors.wheel_covariance6(delta, P, self.cfg, fused, z_var)
+        return factors.wheel_factor(k, delta, dz, cov6, self.cfg), (delta, P, cov6, z_var is not None)
+
+    def _pose_increment(self, s: Step, P_twist, shift: float) -> None:
+        wf = self._pose_factor(s.k, s.a - shift, s.b - shift, P_twist, s)
+        if wf is None:
             return
+        measured = wf.measured()
+        if self.td is not None:
+            wf = self.td.wrap(s, wf, lambda td0, k=s.k, a=s.a, b=s.b: self._pose_factor(k, a - td0, b - td0, P_twist))
+        s.graph.add(wf)
+        if s.pose_guess is None and s.pred is None:
+            s.pose_guess = s.nav_prev.pose().compose(measured)
+
+    def _pose_factor(self, k: int, a: float, b: float, P_twist, s: Step | None = None):
+        """The odometry pose increment's factor of keyframe step k over [a, b] (None when not bracketed)."""
+        inc = pose_increment(self.w, a, b, self.cfg["wheel"]["timeout"])
+        if inc is None:
+            return None
         delta, P = inc
         if P is None:           # a driver that reports a constant pose covariance: per-step noise from the twist
-            P = P_twist if P_twist is not None else np.diag(np.square(self.cfg["wheel"]["default_sigmas"])) * s.dt ** 2
-            self.say(s, OK, self.topic, "pose-cov", "odometry pose covariance does not grow: the pose increment "
-                                                    "takes the twist-propagated covariance")
+            P = P_twist if P_twist is not None else np.diag(np.square(self.cfg["wheel"]["default_sigmas"])) * (b - a) ** 2
+            if s is not None:
+                self.say(s, OK, self.topic, "pose-cov", "odometry pose covariance does not grow: the pose increment "
+                                                        "takes the twist-propagated covariance")
         fused = tuple(n for n in ("x", "y", "yaw") if n in self.sel.pose)
         cov6 = factors.wheel_covariance6(delta, P, self.cfg, fused)
-        wf = factors.wheel_factor(s.k, delta, 0.0, cov6, self.cfg)
-        s.graph.add(self.td.wrap(s, wf) if self.td is not None else wf)
-        if s.pose_guess is None and s.pred is None:
-            s.pose_guess = s.nav_prev.pose().compose(factors.planar_pose3(delta))
+        return factors.wheel_factor(k, delta, 0.0, cov6, self.cfg)
 
 
 class Standstill:

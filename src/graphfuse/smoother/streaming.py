@@ -251,13 +251,15 @@ class SmootherStream:
     def _final(self, T: float) -> bool:
         """Every stream final through T (a message stamped after T, or the clock past T and a known gap)."""
         sm = self.sm
-        for st, topic, timeout in ((sm.wheel, sm.odom_name, sm.cfg["wheel"]["timeout"]),
-                                   (sm.imu, sm.imu_name, self._imu_timeout)):
+        # wheel data shifted by the time offset's td0 (time_offset.py): td0 < 0 needs odometry up to T - td0
+        lead = max(0.0, -sm.time_offset.shift()) if sm.time_offset is not None else 0.0
+        for st, topic, timeout, Ts in ((sm.wheel, sm.odom_name, sm.cfg["wheel"]["timeout"], T + lead),
+                                       (sm.imu, sm.imu_name, self._imu_timeout, T)):
             if st is None:
                 continue
-            if st.t.size and st.t[-1] > T:
+            if st.t.size and st.t[-1] > Ts:
                 continue
-            need = max(T, st.t[-1] + timeout) if st.t.size else T
+            need = max(Ts, st.t[-1] + timeout) if st.t.size else Ts
             if self._clock(topic) < need:
                 return False
         return True
