@@ -1,6 +1,7 @@
 """One job, pure: `run_job` reads the scenario's cached bag (`make_bag`), checks it, injects the faults, runs the
 estimator through `registry.run_estimator` (truth split off first), evaluates, and renames the complete job
-folder into place."""
+folder into place. A worker reads each bag once and checks it once per distinct faults and parameters
+(`study.cache`); every job still gets its own copy of the Recording, so the order of jobs changes no result."""
 from __future__ import annotations
 
 import contextlib
@@ -23,6 +24,7 @@ from graphfuse.io.results import (
     JobInfo,
     JobRecord,
 )
+from graphfuse.study.cache import cached_bag, single_threaded_blas
 from graphfuse.study.plan import BagJob, Job, code_version, load_estimator
 
 JOB_FILES = ("metrics.json", "trajectory.tum", "log.npz", "series.npz")   # + trajectory_smoothed.tum (smoothers)
@@ -45,6 +47,7 @@ def make_bag(bag: BagJob) -> str:
     from graphfuse.io.tum import write_odometry_tum
     from graphfuse.sim import load_scenario, simulate
 
+    single_threaded_blas()
     truth = truth_tum_path(bag.bag_path)
     if not Path(bag.bag_path).exists() or not truth.exists():
         rec = simulate(load_scenario(bag.scenario_path), seed=bag.seed)
@@ -70,13 +73,12 @@ def _check_summary(report) -> CheckSummary:
 
 def run_job(job: Job) -> dict:
     """Run one job and rename its complete folder into place; returns a short status record."""
-    from graphfuse.contracts import check_recording
     from graphfuse.estimate_log import EstimateLog
     from graphfuse.faults import apply_faults
-    from graphfuse.io.bag import read_bag
-    from graphfuse.metrics import EvaluationOptions, evaluate
+    from graphfuse.metrics import EvaluationOptions, evaluate, truth_from_recording
     from graphfuse.io.rl_params import RlParams
 
+    single_threaded_blas()
     if job.recorded:
         from graphfuse.study.recorded import run_recorded_job
         return run_recorded_job(job)
@@ -89,15 +91,16 @@ def run_job(job: Job) -> dict:
                                    code_version(job.entry), repair=job.repair))
     log: EstimateLog | None = None
     try:
-        rec = read_bag(job.bag_path)
+        bag = cached_bag(job.bag_path)          # read once per worker; this job's own copy
+        rec = bag.copy()
         start_ns = rec.start_ns
-        check_input = check_recording(rec)
+        check_input = bag.check(_faults_key(()), rec)
         faulted = apply_faults(rec, list(job.inject))
         est = load_estimator(job.estimator, job.entry)
         cfg = est.load_config(job.config_path, **dict(job.options))
         rl = getattr(cfg, "params", None)
         rl = rl if isinstance(rl, RlParams) else None
-        check_faulted = check_recording(faulted, rl)
+        check_faulted = bag.check(_faults_key(job.inject), faulted, rl)     # = check_input when nothing changed
         repairs, refusals = [], []
         if job.repair:
             from graphfuse.repair import repair_recording
@@ -114,7 +117,8 @@ def run_job(job: Job) -> dict:
         applied = faulted.metadata.get("faults") or []
         windows = event_windows(applied, truth.metadata.get("kidnap") or [], start_ns)
         opts = EvaluationOptions(**dict(job.evaluation), dropouts=windows)
-        m = evaluate(log, truth, opts, inputs)
+        tr = truth_from_recording(truth, opts)       # once: the evaluation and the plotted series share it
+        m = evaluate(log, tr, opts, inputs)
         health = None
         if log.meta.get("health"):
             from graphfuse.metrics.health import health_result
@@ -129,10 +133,15 @@ def run_job(job: Job) -> dict:
             time_offset_s=(log.meta.get("time_offset") or {}).get("final_s"),
             time_offset_sigma_s=(log.meta.get("time_offset") or {}).get("sigma_s"),
             estimator_output=chatter.getvalue()[-4000:], metrics=m, repairs=repairs, repair_refusals=refusals)
-        series = _series_arrays(m, truth, opts)
+        series = _series_arrays(m, tr)
     except Exception as e:        # a failing estimator is a result to report, not a crash of the study
         record, series = failed(record, e), None
     return finish_job(job, record, log, series, t_job)
+
+
+def _faults_key(inject) -> tuple:
+    """What a check of the bag depends on besides the bag and the parameters: the faults injected, in order."""
+    return ("faults", json.dumps(list(inject), sort_keys=True, default=str))
 
 
 def failed(record: JobRecord, e: Exception) -> JobRecord:
@@ -185,11 +194,13 @@ def _thinned_series(series: dict, rows: int) -> dict:
     return out
 
 
-def _series_arrays(m, truth, opts) -> dict:
-    """What the report plots besides the log: the evaluation series and the truth at the same stamps."""
+def _series_arrays(m, truth, opts=None) -> dict:
+    """What the report plots besides the log: the evaluation series and the truth at the same stamps (`truth`: the
+    metrics Truth the evaluation used, or the truth Recording and the evaluation options)."""
     from graphfuse.metrics import truth_from_recording
+    from graphfuse.metrics.truth import Truth
 
-    tr = truth_from_recording(truth, opts)
+    tr = truth if isinstance(truth, Truth) else truth_from_recording(truth, opts)
     out = {"truth.t": tr.t, "truth.pose": tr.pose}
     for which in ("online", "smoothed"):
         tm = getattr(m, which)
