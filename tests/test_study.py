@@ -151,19 +151,39 @@ def test_rerun_skips_unchanged_jobs(tiny):
     assert {j.key: (Path(j.out_dir) / "metrics.json").stat().st_mtime_ns for j in plan.jobs} == before
 
 
-def test_dask_cluster_gives_the_same_metrics_as_the_local_pool(tiny, tmp_path):
+@pytest.mark.parametrize("processes", [False, True], ids=["in-process", "worker-processes"])
+def test_dask_cluster_gives_the_same_numbers_as_the_local_pool(tiny, tmp_path, processes):
+    """`graphfuse run --scheduler`: the tiny study, plus a case that injects what another one does (the same job
+    inputs, its own folder: two tasks, not one), on a LocalCluster; every number and file equals the local run's."""
     distributed = pytest.importorskip("distributed")
     plan, _ = tiny
-    other = study.plan_study(study.load_study(TINY), tmp_path)
-    other = dataclasses.replace(other, jobs=[j for j in other.jobs if j.fault in ("nominal", "imu_dropout_10s")])
+    text = TINY.read_text().replace("../../scenarios/straight_turn_straight",
+                                    str(ROOT / "scenarios" / "straight_turn_straight.toml"))
+    text += '\n[[fault]]\nname = "imu_sign_flip_again"\ninject = ["imu-sign z"]\n'
+    other = study.plan_study(study.load_study(write_study(tmp_path, text, "study_tiny.toml")), tmp_path / "r")
     study.write_plan(other)
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as c:
+    again = {j.fault: j for j in other.jobs}
+    assert again["imu_sign_flip_again"].key == again["imu_sign_flip"].key
+    with distributed.LocalCluster(n_workers=2 if processes else 1, threads_per_worker=1 if processes else 2,
+                                  processes=processes, dashboard_address=None) as c:
         res = study.run_plan(other, scheduler=c.scheduler_address)
-    assert len(res.ran) == 2 and not res.failed
+    assert len(res.ran) == len(plan.jobs) + 1 and not res.failed, res.failed
+    summary.write_summary(other.results_dir)
     local = {r["fault"]: summary.comparable(r) for r in summary.build_summary(plan.results_dir)["rows"]}
     dask = {r["fault"]: summary.comparable(r) for r in summary.build_summary(other.results_dir)["rows"]}
-    for fault in ("nominal", "imu_dropout_10s"):
-        assert dask[fault] == local[fault]
+    assert set(dask) == set(local) | {"imu_sign_flip_again"}
+    for fault, row in dask.items():
+        want = local[fault.replace("_again", "")]
+        assert {k: v for k, v in row.items() if k not in ("fault", "dir")} == \
+            {k: v for k, v in want.items() if k not in ("fault", "dir")}, fault
+    here = {j.fault: Path(j.out_dir) for j in plan.jobs}
+    for j in other.jobs:
+        ref = here[j.fault.replace("_again", "")]
+        mine, theirs = (json.loads((d / "metrics.json").read_text()) for d in (Path(j.out_dir), ref))
+        for k in ("metrics", "check", "diagnostics", "faults_applied", "fault_windows_s", "start_ns", "end_ns"):
+            assert mine.get(k) == theirs.get(k), (j.fault, k)
+        for f in study.JOB_FILES[1:]:        # the trajectory, the thinned log and series: byte for byte
+            assert (Path(j.out_dir) / f).read_bytes() == (ref / f).read_bytes(), (j.fault, f)
 
 
 def _slow_tiny_study_running(tmp_path):

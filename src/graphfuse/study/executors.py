@@ -80,7 +80,9 @@ class DaskExecutor:
         items = list(items)
         if not items:
             return
-        # key per job: a resubmitted identical job is the same task
+        # key per job: a resubmitted identical job is the same task; two jobs with the same inputs but their own
+        # folders (two cases that inject the same faults) are two tasks. The scheduler starts equal-priority tasks in
+        # submission order: the plan's, a bag's jobs together, as on the local pool.
         self.futures = self.client.map(fn, items, key=[f"graphfuse-{fn.__name__}-{_item_key(i)}" for i in items])
         for f in as_completed(self.futures):
             yield f.result()
@@ -96,4 +98,6 @@ class DaskExecutor:
 
 
 def _item_key(item) -> str:
-    return item.key if isinstance(item, Job) else _sha(item.bag_path.encode())[:16]
+    if isinstance(item, Job):
+        return item.key + "-" + _sha(item.out_dir.encode())[:8]
+    return _sha(item.bag_path.encode())[:16]
