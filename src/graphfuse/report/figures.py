@@ -36,7 +36,11 @@ COLORS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:b
 WIDTH = 12.0               # inches: every case figure is this wide (the page is ~1400 px)
 STYLE = {"font.size": 8, "axes.titlesize": 8, "axes.labelsize": 8, "xtick.labelsize": 7, "ytick.labelsize": 7,
          "legend.fontsize": 7, "axes.titlelocation": "left", "lines.linewidth": 1.0, "axes.grid": True,
-         "grid.alpha": 0.3, "figure.constrained_layout.h_pad": 0.03, "figure.constrained_layout.w_pad": 0.03}
+         "grid.alpha": 0.3, "figure.constrained_layout.h_pad": 0.03, "figure.constrained_layout.w_pad": 0.03,
+         # titles at the top of their panel: no panel has top ticks or a top label, so matplotlib's automatic
+         # title placement (which measures every axis's tick labels at each layout pass and draw, a quarter of a
+         # case's drawing time) finds the same place; the images are the same, byte for byte
+         "axes.titley": 1.0}
 WINDOW = {"color": "0.6", "alpha": 0.25}
 
 
