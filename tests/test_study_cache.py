@@ -2,7 +2,6 @@
 (study.cache), every job still gets its own copy, and neither the cache nor the order of jobs changes a result."""
 from __future__ import annotations
 
-import ctypes
 import dataclasses
 import json
 import os
@@ -12,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from graphfuse import study
+from graphfuse import registry, study
 from graphfuse.study import cache
 from graphfuse.study.job import make_bag
 
@@ -124,19 +123,23 @@ def test_a_broken_bag_fails_its_job_clearly_and_is_not_cached(tiny_plan, tmp_pat
     assert not list(tmp_path.rglob(".*.tmp"))
 
 
-def test_jobs_run_with_one_blas_thread():
-    cache.single_threaded_blas()
-    libs = cache._loaded_openblas()
-    assert libs, "numpy's OpenBLAS is not mapped into this process"
-    counts = []
-    for lib in libs:
-        h = ctypes.CDLL(lib)
-        for name in ("scipy_openblas_get_num_threads64_", "scipy_openblas_get_num_threads",
-                     "openblas_get_num_threads64_", "openblas_get_num_threads"):
-            fn = getattr(h, name, None)
-            if fn is not None:
-                fn.restype = ctypes.c_int
-                counts.append(fn())
-                break
-    assert counts and all(c == 1 for c in counts), counts
-    assert os.environ["OPENBLAS_NUM_THREADS"] == "1"
+def test_jobs_run_with_one_blas_thread_and_the_caller_keeps_its_own(tiny_plan, tmp_path, monkeypatch):
+    before = cache.blas_threads()
+    assert before, "numpy's OpenBLAS is not mapped into this process"
+    env = os.environ.get("OPENBLAS_NUM_THREADS")
+    with cache.single_threaded_blas():
+        assert cache.blas_threads() == [1] * len(before) and os.environ["OPENBLAS_NUM_THREADS"] == "1"
+        with cache.single_threaded_blas():          # a second job at once (a Dask worker's other thread)
+            assert cache.blas_threads() == [1] * len(before)
+        assert cache.blas_threads() == [1] * len(before)      # the first one still runs
+    assert cache.blas_threads() == before and os.environ.get("OPENBLAS_NUM_THREADS") == env
+    seen = []
+    real = registry.run_estimator
+
+    def spy(*a, **k):
+        seen.append(cache.blas_threads())
+        return real(*a, **k)
+    monkeypatch.setattr(registry, "run_estimator", spy)
+    j = dataclasses.replace(tiny_plan.jobs[0], out_dir=str(tmp_path / "job"))
+    assert study.run_job(j)["status"] == "ok"
+    assert seen == [[1] * len(before)] and cache.blas_threads() == before

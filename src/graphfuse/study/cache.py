@@ -24,7 +24,6 @@ THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"
 
 _lock = threading.RLock()
 _bags: OrderedDict[tuple, "CachedBag"] = OrderedDict()
-_blas_done = False
 stats = {"reads": 0, "hits": 0, "checks": 0, "check_hits": 0}     # this process's counts (tests read them)
 
 
@@ -91,37 +90,89 @@ def clear() -> None:
             stats[k] = 0
 
 
-def single_threaded_blas() -> None:
-    """One thread for OpenBLAS (numpy's and scipy's copies) in this process, and for numeric libraries loaded later.
+@contextlib.contextmanager
+def single_threaded_blas():
+    """One thread for OpenBLAS (numpy's and scipy's copies) while a job runs, and for numeric libraries loaded then.
 
     A study runs one job per core already; each job's BLAS calls are small (a dot product over a few thousand
     samples, 6x6 solves), where OpenBLAS's own threads only contend with the other workers for the same cores (the
     turn-lag correlation of one job: 2 s with them, 0.03 s without, on this 2-core machine). One thread also makes a
     job's numbers independent of the machine's core count and of how it runs (a Dask nanny starts its workers with
-    OPENBLAS_NUM_THREADS=1 too). Idempotent; cheap after the first call."""
-    global _blas_done
-    if _blas_done:
-        return
+    OPENBLAS_NUM_THREADS=1): a long dot product split over threads sums in another order. Nested and concurrent
+    uses (a Dask worker's threads) share one setting; the last one out restores what the process had, so a caller
+    running jobs in its own process (a test, an in-process cluster) keeps its own BLAS threads outside them."""
+    global _blas_users, _blas_saved
     with _lock:
-        if _blas_done:
-            return
-        for v in THREAD_VARIABLES:
-            os.environ[v] = "1"
-        import numpy  # noqa: F401  (loads numpy's OpenBLAS)
-        with contextlib.suppress(ImportError):
-            import scipy.linalg  # noqa: F401  (loads scipy's)
-        for lib in _loaded_openblas():
+        if _blas_users == 0:
+            _blas_saved = ({v: os.environ.get(v) for v in THREAD_VARIABLES}, _set_blas_threads(1))
+            for v in THREAD_VARIABLES:
+                os.environ[v] = "1"
+        _blas_users += 1
+    try:
+        yield
+    finally:
+        with _lock:
+            _blas_users -= 1
+            if _blas_users == 0 and _blas_saved is not None:
+                env, threads = _blas_saved
+                for v, old in env.items():
+                    if old is None:
+                        os.environ.pop(v, None)
+                    else:
+                        os.environ[v] = old
+                for fn_set, n in threads:
+                    fn_set(n)
+                _blas_saved = None
+
+
+_blas_users = 0
+_blas_saved = None
+
+
+def blas_threads() -> list[int]:
+    """The thread count of every OpenBLAS loaded in this process."""
+    return [get() for get, _ in _blas_functions()]
+
+
+def _set_blas_threads(n: int) -> list:
+    """Set every loaded OpenBLAS to `n` threads; returns (setter, previous count) pairs."""
+    _ensure_loaded()
+    out = []
+    for get, set_ in _blas_functions():
+        out.append((set_, get()))
+        set_(n)
+    return out
+
+
+def _ensure_loaded() -> None:
+    import numpy  # noqa: F401  (loads numpy's OpenBLAS)
+    with contextlib.suppress(ImportError):
+        import scipy.linalg  # noqa: F401  (loads scipy's)
+
+
+_FUNCTIONS: dict[str, tuple] = {}
+
+
+def _blas_functions() -> list[tuple]:
+    """(get_num_threads, set_num_threads) of every OpenBLAS mapped into this process."""
+    out = []
+    for lib in _loaded_openblas():
+        if lib not in _FUNCTIONS:
+            pair = None
             with contextlib.suppress(OSError):
-                handle = ctypes.CDLL(lib)
-                for name in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
-                             "openblas_set_num_threads64_", "openblas_set_num_threads"):
-                    fn = getattr(handle, name, None)
-                    if fn is not None:
-                        fn.argtypes = [ctypes.c_int]
-                        fn.restype = None
-                        fn(1)
-                        break
-        _blas_done = True
+                h = ctypes.CDLL(lib)
+                for suffix in ("64_", ""):
+                    for prefix in ("scipy_openblas", "openblas"):
+                        get = getattr(h, f"{prefix}_get_num_threads{suffix}", None)
+                        set_ = getattr(h, f"{prefix}_set_num_threads{suffix}", None)
+                        if get is not None and set_ is not None and pair is None:
+                            get.restype, get.argtypes = ctypes.c_int, []
+                            set_.restype, set_.argtypes = None, [ctypes.c_int]
+                            pair = (get, set_)
+            _FUNCTIONS[lib] = pair
+        if _FUNCTIONS[lib] is not None:
+            out.append(_FUNCTIONS[lib])
+    return out
 
 
 def _loaded_openblas() -> list[str]:

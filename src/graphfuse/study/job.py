@@ -47,10 +47,10 @@ def make_bag(bag: BagJob) -> str:
     from graphfuse.io.tum import write_odometry_tum
     from graphfuse.sim import load_scenario, simulate
 
-    single_threaded_blas()
     truth = truth_tum_path(bag.bag_path)
     if not Path(bag.bag_path).exists() or not truth.exists():
-        rec = simulate(load_scenario(bag.scenario_path), seed=bag.seed)
+        with single_threaded_blas():
+            rec = simulate(load_scenario(bag.scenario_path), seed=bag.seed)
         write_odometry_tum(truth, rec["/ground_truth/odom"], TUM_DECIMALS)
         write_bag(rec, bag.bag_path, compress=True)
     return bag.bag_path
@@ -72,13 +72,18 @@ def _check_summary(report) -> CheckSummary:
 
 
 def run_job(job: Job) -> dict:
-    """Run one job and rename its complete folder into place; returns a short status record."""
+    """Run one job and rename its complete folder into place; returns a short status record. BLAS runs with one
+    thread meanwhile (`single_threaded_blas`): the numbers do not depend on the core count or the executor."""
+    with single_threaded_blas():
+        return _run_job(job)
+
+
+def _run_job(job: Job) -> dict:
     from graphfuse.estimate_log import EstimateLog
     from graphfuse.faults import apply_faults
     from graphfuse.metrics import EvaluationOptions, evaluate, truth_from_recording
     from graphfuse.io.rl_params import RlParams
 
-    single_threaded_blas()
     if job.recorded:
         from graphfuse.study.recorded import run_recorded_job
         return run_recorded_job(job)
