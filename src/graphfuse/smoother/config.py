@@ -187,7 +187,7 @@ SCHEMA = {
                                         "poses' twist: at the initial guess it biases td)"),
         "relinearize_skip": I(5, min=1, max=1000, help="iSAM2 relinearization check every N updates while td is "
                                                        "estimated (the smaller of this and solver.relinearize_skip)"),
-        "restamp_step": F(0.002, min=1e-5, max=1.0, help="s: the wheel data are shifted again by the estimate when "
+        "restamp_step": F(0.01, min=1e-5, max=1.0, help="s: the wheel data are shifted again by the estimate when "
                           "it moved by more than this and 2 sigma from the shift in use (iSAM2; the factors made "
                           "with another shift are measured again)"),
         "settle_sigma": F(0.005, min=1e-6, max=1.0, help="s: td's marginal sigma below which it counts as settled "
