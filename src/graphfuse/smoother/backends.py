@@ -11,6 +11,13 @@ A backend holds one *segment* of keyframes starting at `k0`: after a failure the
 
 `gtsam_s` accumulates the time spent inside gtsam (updates, estimates, marginals) and `update_s` each
 keyframe's update latency, for the benchmark's glue-vs-solver ratio.
+
+What is computed per keyframe is only what the smoother uses (costs measured on `long_run`, benchmarks/bench_smoother.py):
+the newest keyframe's X, V, B by the typed single-key estimates (no whole-trajectory estimate), and their
+covariances from one joint marginal (`joint_marginal`), not one marginal call per variable; the fixed-lag
+window is never estimated whole. iSAM2's smoothed covariances stay per-key marginals: the Bayes tree caches each
+clique's separator marginal between calls, so the pass costs about 0.2 ms per keyframe (a pass of our own down
+the tree, linearizing and eliminating again, was no cheaper).
 """
 from __future__ import annotations
 
@@ -54,7 +61,7 @@ class Isam2Backend:
     def update(self, graph, values, stamps, remove=()) -> list[int]:
         """Add factors and new variables (stamps: key -> seconds); returns the new factors' indices."""
         t = time.perf_counter()
-        res = self._timed(self.isam.update, graph, values, list(remove))
+        res = self.last_result = self._timed(self.isam.update, graph, values, list(remove))
         self.update_s.append(time.perf_counter() - t)
         return list(res.getNewFactorsIndices())
 
@@ -81,7 +88,16 @@ class Isam2Backend:
     def marginal(self, key):
         return self._timed(self.isam.marginalCovariance, key)
 
+    def joint_marginal(self, keys, dims) -> list[np.ndarray]:
+        """The marginal covariance blocks of `keys` (of sizes `dims`) from one joint marginal: e.g. the newest
+        keyframe's X, V, B, which sit together in the Bayes tree's root clique."""
+        J = self._timed(self.isam.jointMarginalCovariance, list(keys)).fullMatrix()
+        ends = np.cumsum(dims)
+        return [J[e - d:e, e - d:e] for e, d in zip(ends, dims)]
+
     def smoothed(self, k1: int) -> list[tuple]:
+        # per key, not joint: marginalCovariance caches each clique's separator marginal for the next key, where
+        # a joint marginal of an old keyframe walks to the root every time (27 s instead of 1 s on long_run)
         est = self.estimate()
         return [(est.atPose3(X(k)), est.atVector(V(k)), est.atConstantBias(B(k)),
                  self.marginal(X(k)), self.marginal(B(k))) for k in range(self.k0, k1)]
@@ -91,7 +107,10 @@ class FixedLagBackend(Isam2Backend):
     online, removes_factors, keeps_past = True, False, False
 
     def __init__(self, cfg: dict, k0: int = 0):
-        self.isam = gtsam.IncrementalFixedLagSmoother(cfg["solver"]["lag"], isam2_params(cfg))
+        self.smoother = gtsam.IncrementalFixedLagSmoother(cfg["solver"]["lag"], isam2_params(cfg))
+        # the smoother's own iSAM2 (a live reference): its typed single-key estimates read one key, where the
+        # fixed-lag smoother's compute the whole window's estimate on every call
+        self.isam = self.smoother.getISAM2()
         self.k0 = k0
         self.lag = cfg["solver"]["lag"]
         self.dt = 1.0 / cfg["keyframes"]["rate"]
@@ -103,12 +122,10 @@ class FixedLagBackend(Isam2Backend):
 
     def update(self, graph, values, stamps, remove=()) -> list[int]:
         t = time.perf_counter()
-        self._timed(self.isam.update, graph, values, stamps, list(remove))
+        self._timed(self.smoother.update, graph, values, stamps, list(remove))
         self.update_s.append(time.perf_counter() - t)
-        new_indices = list(self.isam.getISAM2Result().getNewFactorsIndices())
-        # One estimate of the whole (bounded) window per update: the typed single-key getters of the
-        # fixed-lag smoother recompute it on every call.
-        self.est = self._timed(self.isam.calculateEstimate)
+        self.last_result = self.smoother.getISAM2Result()
+        new_indices = list(self.last_result.getNewFactorsIndices())
         for key, ts in stamps.items():
             if gtsam.Symbol(key).chr() == ord("x"):
                 self.stamps[gtsam.Symbol(key).index()] = ts
@@ -117,7 +134,7 @@ class FixedLagBackend(Isam2Backend):
         newest = max(self.stamps.values())
         while self.next_out in self.stamps and self.stamps[self.next_out] < newest + 2 * self.dt - self.lag:
             k = self.next_out
-            self.leaving[k] = (self.pose(k), self.velocity(k), self.bias(k), self.marginal(X(k)), self.marginal(B(k)))
+            self.leaving[k] = (self.pose(k), self.velocity(k), self.bias(k), *self.joint_marginal([X(k), B(k)], (6, 6)))
             del self.stamps[k]
             self.next_out += 1
         return new_indices
@@ -125,25 +142,10 @@ class FixedLagBackend(Isam2Backend):
     def refine(self, n: int) -> None:
         pass
 
-    def estimate(self) -> gtsam.Values:
-        return self.est
-
-    def pose(self, k):
-        return self.est.atPose3(X(k))
-
-    def velocity(self, k):
-        return self.est.atVector(V(k))
-
-    def bias(self, k):
-        return self.est.atConstantBias(B(k))
-
-    def vector(self, key):
-        return self.est.atVector(key)
-
     def smoothed(self, k1: int) -> list[tuple]:
         out = [self.leaving[k] for k in range(self.k0, min(self.next_out, k1))]
         for k in range(max(self.next_out, self.k0), k1):
-            out.append((self.pose(k), self.velocity(k), self.bias(k), self.marginal(X(k)), self.marginal(B(k))))
+            out.append((self.pose(k), self.velocity(k), self.bias(k), *self.joint_marginal([X(k), B(k)], (6, 6))))
         return out
 
 
@@ -210,11 +212,14 @@ BACKENDS = {"isam2": Isam2Backend, "fixed_lag": FixedLagBackend, "batch": BatchB
 
 
 def latency_summary(update_s: list[float]) -> dict:
-    """Per-keyframe update latency: median, p99, max, and the medians of the first and last 10% (flatness)."""
+    """Per-keyframe latency: median, p99, max, the medians of the first and last 10% and of each tenth of the run
+    in order (flatness)."""
     if not update_s:
         return {}
     a = np.asarray(update_s) * 1e3
     tenth = max(1, a.size // 10)
     return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
             "first_10pct_median": float(np.median(a[:tenth])), "last_10pct_median": float(np.median(a[-tenth:])),
+            "tenths_median": [float(np.median(part)) for part in np.array_split(a, min(10, a.size))],
+            "tenths_p99": [float(np.percentile(part, 99)) for part in np.array_split(a, min(10, a.size))],
             "n": int(a.size)}

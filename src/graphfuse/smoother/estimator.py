@@ -331,21 +331,25 @@ class RoverSmoother:
         """Before the first keyframe: the collectors and the run's counters."""
         self.states, self.smoothed_parts, self.resets = StateCollector(), [], []
         self.consecutive, self.last_reset_k, self.imu_disabled_at = 0, -2, None
-        self.gtsam_s, self.update_s = 0.0, []
+        self.gtsam_s, self.update_s, self.keyframe_s = 0.0, [], []
         self.every = self.cfg["solver"]["marginals_every"]
         self.last_cov, self.cov_world, self.cov_v = (None, None), np.full((6, 6), np.nan), np.zeros((3, 3))
 
     def advance(self, k: int) -> None:
         """Keyframe k: the sources' step, the update, the online state logged, the post-update sources."""
+        t = time.perf_counter()
         s = self.step(k)
         self.solve(s)
         self.log_online(k, s.b)
         for src in self.post:      # loop closures: they need keyframe k's logged estimate and covariance
             src.after_update(k, s.b)
+        self.keyframe_s.append(time.perf_counter() - t)
 
     def end(self) -> EstimateLog:
         """After the last keyframe: the final segment's smoothed states, then the log."""
+        t = time.perf_counter()
         self.harvest(self.n_kf, trusted=True)
+        self.smoothed_s = time.perf_counter() - t      # the final segment's smoothed states and covariances
         return self.log()
 
     def first_keyframe(self) -> None:
@@ -459,14 +463,14 @@ class RoverSmoother:
 
     def log_online(self, k: int, t_kf: float) -> None:
         if self.backend.online and (k % self.every == 0 or k == self.n_kf - 1 or k == self.backend.k0):
-            self.last_cov = (self.backend.marginal(X(k)), self.backend.marginal(B(k)))
-            mv = self.backend.marginal(V(k))
-            self.cov_v = np.zeros((3, 3)) if mv is None else np.asarray(mv)
+            # one joint marginal of the newest keyframe (and td): its variables share the root clique
+            td = (TD_KEY,) if self.time_offset is not None else ()
+            cx, cv, cb, *ctd = self.backend.joint_marginal([X(k), V(k), B(k), *td], (6, 3, 6) + (1,) * len(td))
+            self.last_cov, self.cov_v = (cx, cb), cv
             R = self.nav.pose().rotation().matrix()
-            self.cov_world = body_to_world_pose_covariance(R, matrix_to_rpy(R), np.asarray(self.last_cov[0]))
-            if self.time_offset is not None:
-                m = self.backend.marginal(TD_KEY)
-                self.td_sigma = float(np.sqrt(np.asarray(m)[0, 0])) if m is not None else None
+            self.cov_world = body_to_world_pose_covariance(R, matrix_to_rpy(R), np.asarray(cx))
+            if ctd:
+                self.td_sigma = float(np.sqrt(ctd[0][0, 0]))
         entry = (self.nav.pose(), self.nav.velocity(), self.bias, *self.last_cov)
         self.seg_online.append(entry)
         to = self.time_offset
@@ -517,7 +521,9 @@ class RoverSmoother:
         online = self.states.build() if self.backend.online else smoothed_table
         # run timings are kept apart from the estimate (EstimateLog.save leaves them out: same input, same bytes)
         timing = {"wall_s": time.perf_counter() - self.wall0, "gtsam_s": self.gtsam_s,
-                  "update_s": float(sum(self.update_s)), "update_latency_ms": latency_summary(self.update_s)}
+                  "update_s": float(sum(self.update_s)), "update_latency_ms": latency_summary(self.update_s),
+                  "keyframe_latency_ms": latency_summary(self.keyframe_s),
+                  "smoothed_s": getattr(self, "smoothed_s", 0.0)}
         meta = {"solver": cfg["solver"]["kind"], "keyframes": self.n_kf, "odom_topic": self.odom_name,
                 "imu_topic": self.imu_name, "config": cfg.get("_path"), "timing": timing,
                 "imu_noise_density": [self.imu.gyro_density, self.imu.acc_density] if self.imu else None,
