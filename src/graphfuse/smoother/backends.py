@@ -15,9 +15,12 @@ keyframe's update latency, for the benchmark's glue-vs-solver ratio.
 What is computed per keyframe is only what the smoother uses (costs measured on `long_run`, benchmarks/bench_smoother.py):
 the newest keyframe's X, V, B by the typed single-key estimates (no whole-trajectory estimate), and their
 covariances from one joint marginal (`joint_marginal`), not one marginal call per variable; the fixed-lag
-window is never estimated whole. iSAM2's smoothed covariances stay per-key marginals: the Bayes tree caches each
-clique's separator marginal between calls, so the pass costs about 0.2 ms per keyframe (a pass of our own down
-the tree, linearizing and eliminating again, was no cheaper).
+window is never estimated whole. The first marginal after an update pays for the separator marginals down the
+Bayes tree (cached until the next update), so the joint call saves little (~14% on iSAM2, nothing on fixed-lag).
+Old keyframes' covariances (iSAM2's smoothed pass, a keyframe leaving the fixed-lag window) stay per-key
+marginals: a joint marginal of an old keyframe does not reuse those caches (27 s instead of 1 s for iSAM2's pass
+on long_run; a fixed-lag p90 of 2.9 ms instead of 0.5 ms), and a pass of our own down the tree, linearizing and
+eliminating again, was no cheaper than the cached per-key calls (about 0.2 ms per keyframe).
 """
 from __future__ import annotations
 
@@ -96,8 +99,7 @@ class Isam2Backend:
         return [J[e - d:e, e - d:e] for e, d in zip(ends, dims)]
 
     def smoothed(self, k1: int) -> list[tuple]:
-        # per key, not joint: marginalCovariance caches each clique's separator marginal for the next key, where
-        # a joint marginal of an old keyframe walks to the root every time (27 s instead of 1 s on long_run)
+        # per key, not joint: marginalCovariance reuses the cached separator marginals (module doc)
         est = self.estimate()
         return [(est.atPose3(X(k)), est.atVector(V(k)), est.atConstantBias(B(k)),
                  self.marginal(X(k)), self.marginal(B(k))) for k in range(self.k0, k1)]
@@ -134,7 +136,7 @@ class FixedLagBackend(Isam2Backend):
         newest = max(self.stamps.values())
         while self.next_out in self.stamps and self.stamps[self.next_out] < newest + 2 * self.dt - self.lag:
             k = self.next_out
-            self.leaving[k] = (self.pose(k), self.velocity(k), self.bias(k), *self.joint_marginal([X(k), B(k)], (6, 6)))
+            self.leaving[k] = (self.pose(k), self.velocity(k), self.bias(k), self.marginal(X(k)), self.marginal(B(k)))
             del self.stamps[k]
             self.next_out += 1
         return new_indices
@@ -145,7 +147,7 @@ class FixedLagBackend(Isam2Backend):
     def smoothed(self, k1: int) -> list[tuple]:
         out = [self.leaving[k] for k in range(self.k0, min(self.next_out, k1))]
         for k in range(max(self.next_out, self.k0), k1):
-            out.append((self.pose(k), self.velocity(k), self.bias(k), *self.joint_marginal([X(k), B(k)], (6, 6))))
+            out.append((self.pose(k), self.velocity(k), self.bias(k), self.marginal(X(k)), self.marginal(B(k))))
         return out
 
 
