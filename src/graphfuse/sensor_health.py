@@ -130,6 +130,7 @@ class _Sensor:
     role: str                                     # wheel | imu | other
     last_ns: int | None = None                    # newest message stamped at or before the last evaluation
     ahead: list = field(default_factory=list)      # stamps fed beyond it (arrays and single ints), not yet reached
+    ahead_sorted: bool = False                     # ahead is one sorted array
     quarantined_at: int | None = None             # quarantine start, None when admitted
     passing_since: int | None = None              # all tests passed continuously since (while quarantined)
     nis: deque = field(default_factory=deque)     # (t_ns, nis, dof)
@@ -220,6 +221,7 @@ class SensorHealth:
         if name in self.sensors and len(t_ns):
             s = self.sensors[name]
             s.ahead.append(np.asarray(t_ns, np.int64))
+            s.ahead_sorted = False
             t_min = int(np.min(t_ns))
             self.t_first = t_min if self.t_first is None else min(self.t_first, t_min)
 
@@ -256,6 +258,7 @@ class SensorHealth:
         if s is not None:
             t_ns = int(t_ns)
             s.ahead.append(t_ns)
+            s.ahead_sorted = False
             if self.t_first is None or t_ns < self.t_first:
                 self.t_first = t_ns
 
@@ -374,13 +377,16 @@ class SensorHealth:
         """last_ns: the newest stamp at or before t, whatever was fed beyond it (the stale test stays causal)."""
         if not s.ahead:
             return
-        fed = np.concatenate([np.atleast_1d(np.asarray(a, np.int64)) for a in s.ahead])
-        reached = fed[fed <= t]
-        if reached.size:
-            newest = int(reached.max())
+        if len(s.ahead) > 1 or not isinstance(s.ahead[0], np.ndarray) or not s.ahead_sorted:
+            # new stamps since the last evaluation: one sorted array, so each evaluation is a binary search
+            s.ahead = [np.sort(np.concatenate([np.atleast_1d(np.asarray(a, np.int64)) for a in s.ahead]))]
+            s.ahead_sorted = True
+        fed = s.ahead[0]
+        n = int(np.searchsorted(fed, t, side="right"))
+        if n:
+            newest = int(fed[n - 1])
             s.last_ns = newest if s.last_ns is None else max(s.last_ns, newest)
-        rest = fed[fed > t]
-        s.ahead = [rest] if rest.size else []
+        s.ahead = [fed[n:]] if n < fed.size else []
 
     def _event(self, t: int, s: _Sensor, action: str, test: str, stat: float, bound: float, msg: str) -> None:
         self.events.append(HealthEvent(int(t), s.name, action, test, float(stat), float(bound), msg))

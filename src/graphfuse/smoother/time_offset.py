@@ -241,7 +241,7 @@ class TimeOffset:
         self.td0 = self.value
         n = 0
         for idx, r in list(self.live.items()):
-            if abs(r.td0 - self.td0) <= c["restamp_step"] or idx in self.refresh_remove:
+            if abs(r.td0 - self.td0) <= c["restamp_step"]:
                 continue
             plain = r.measure(self.td0) if r.measure is not None else None
             if plain is None:           # the shifted interval leaves the data: keep the factor as it is
