@@ -30,14 +30,26 @@ def nees_values(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
     err, cov = np.asarray(err, float), np.asarray(cov, float)
     out = np.full(len(err), np.nan)
     good = np.all(np.isfinite(cov), axis=(1, 2)) & np.all(np.isfinite(err), axis=1)
-    for k in np.flatnonzero(good):
-        try:
-            L = np.linalg.cholesky(cov[k])
-        except np.linalg.LinAlgError:
-            continue
-        z = np.linalg.solve(L, err[k])        # whitened error: |z|^2 = e' P^-1 e
-        out[k] = float(z @ z)
+    _whitened_norms(err, cov, np.flatnonzero(good), out)
     return out
+
+
+def _whitened_norms(err: np.ndarray, cov: np.ndarray, idx: np.ndarray, out: np.ndarray) -> None:
+    """out[k] = |L_k^-1 e_k|^2 with P_k = L_k L_k' for the samples `idx`, all in one stacked Cholesky; when
+    some P_k is not positive definite (numpy then refuses the whole stack) the stack is halved until each
+    refusing sample stands alone and is left NaN."""
+    if idx.size == 0:
+        return
+    try:
+        L = np.linalg.cholesky(cov[idx])
+    except np.linalg.LinAlgError:
+        if idx.size > 1:
+            half = idx.size // 2
+            _whitened_norms(err, cov, idx[:half], out)
+            _whitened_norms(err, cov, idx[half:], out)
+        return
+    z = np.linalg.solve(L, err[idx][..., None])[..., 0]      # whitened errors: |z|^2 = e' P^-1 e
+    out[idx] = np.einsum("ij,ij->i", z, z)
 
 
 @dataclass
