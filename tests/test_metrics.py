@@ -439,3 +439,23 @@ def test_smoothness_is_the_step_to_step_change_of_the_error():
     drift = pose.copy()
     drift[:, 1] += 0.05 * (t - t[0]) / NS
     assert M.smoothness(t[::5], drift[::5], t, pose).step_rms_m == pytest.approx(0.05 * 0.1, rel=1e-6)
+
+
+def test_nees_values_leave_only_unusable_covariances_nan():
+    """e' P^-1 e for every finite, positive-definite P, however many unusable ones sit among them in the stack."""
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(257, 3, 3))
+    P = A @ A.transpose(0, 2, 1) + 1e-3 * np.eye(3)
+    e = rng.normal(size=(257, 3))
+    bad = [0, 7, 8, 128, 200, 256]
+    P[0] = np.diag([1.0, -1.0, 1.0])             # indefinite
+    P[7] = 0.0                                    # singular
+    P[8, 1, 1] = np.nan
+    P[128] = -np.eye(3)
+    P[200] = np.diag([1.0, 1.0, 0.0])
+    e[256, 2] = np.inf
+    eps = M.nees_values(e, P)
+    assert list(np.flatnonzero(np.isnan(eps))) == bad
+    good = np.setdiff1d(np.arange(257), bad)
+    direct = np.array([e[k] @ np.linalg.inv(P[k]) @ e[k] for k in good])
+    assert eps[good] == pytest.approx(direct, rel=1e-9)
