@@ -160,6 +160,30 @@ def test_scan_match_topic_on_loop_and_corridor(simulated):
     assert np.median(np.sqrt(corridor["twist_covariance"][:, 0, 0])) > 10.0
 
 
+def test_scan_match_topic_memo_gives_the_computed_topic_and_recomputes_for_other_scans(simulated):
+    """The memo's topic equals a fresh matching, is the caller's own copy, and a changed scan (or a changed
+    setting) is matched again."""
+    from graphfuse.scanmatch import topic as T
+    rec = simulated("straight_turn_straight").split_truth()[0]
+    laser = next(n for n, t in rec.topics.items() if t.msgtype.endswith("LaserScan"))
+    T._memo.clear()
+    first = T.scan_match_topic(rec)
+    fresh = T._increments_topic(rec, "", "base_link", None, "/scan_match/twist", 1e-3, 1e-3)
+    again = T.scan_match_topic(rec.copy())
+    for t in (fresh, again):
+        assert np.array_equal(t.stamp, first.stamp)
+        assert all(np.array_equal(t.data[k], first.data[k]) for k in first.data)
+    again.data["linear"][:] = 0.0                      # the caller's copy: the memo does not see this
+    assert np.array_equal(T.scan_match_topic(rec).data["linear"], first.data["linear"])
+    moved = rec.copy()
+    moved[laser].data["ranges"][len(moved[laser]) // 2] *= 1.05
+    changed = T.scan_match_topic(moved)
+    assert not np.array_equal(changed.data["linear"], first.data["linear"])
+    looser = T.scan_match_topic(rec, min_sigma_xy=1e-2)
+    assert not np.array_equal(looser.data["twist_covariance"], first.data["twist_covariance"])
+    assert len(T._memo) <= T.MEMO_SIZE
+
+
 def test_empty_and_tiny_scans_give_a_failed_match_not_a_crash():
     """small_gicp cannot index an empty cloud: prepare keeps no tree for it, and ICP reports no inliers."""
     rng = np.random.default_rng(8)

@@ -6,6 +6,8 @@ A schema is a dict of key -> Field (or a nested dict for a table, or [dict] for 
 """
 from __future__ import annotations
 
+import copy
+
 import math
 import tomllib
 from dataclasses import dataclass
@@ -157,8 +159,21 @@ def load_yaml(path: str | Path, what: str = "file") -> object:
     if not p.is_file():
         raise ConfigError(f"{p}: no such {what}")
     try:
-        return YAML(typ="safe").load(p.read_text())
+        text = p.read_text()
     except UnicodeDecodeError:
         raise ConfigError(f"{p}: not a text file") from None
-    except YAMLError as e:
-        raise ConfigError(f"{p}: not valid YAML: {' '.join(str(e).split())}") from None
+    doc = _parsed_yaml.get(text)
+    if doc is None:
+        try:
+            doc = YAML(typ="safe").load(text)
+        except YAMLError as e:
+            raise ConfigError(f"{p}: not valid YAML: {' '.join(str(e).split())}") from None
+        if len(_parsed_yaml) >= 64:
+            _parsed_yaml.clear()
+        _parsed_yaml[text] = doc
+    return copy.deepcopy(doc)
+
+
+# Parsed YAML by its text: ruamel's pure-Python loader takes ~40 ms for a robot_localization file, and a study's
+# worker reads the same few files for every job. Each caller gets its own deep copy.
+_parsed_yaml: dict[str, object] = {}

@@ -5,8 +5,16 @@ and returns a geometry_msgs/msg/TwistWithCovarianceStamped topic: the constant b
 base from scan i-1 to scan i (SE(2) logarithm / dt), with covariance J Sigma_icp J' / dt^2. Degenerate
 directions keep their inflated ICP variance, so a filter fusing the topic is not told false confidence.
 Stamped at the later scan (causal); frame_id = the base frame.
+
+The topic depends on nothing but the laser messages, the mount and the parameters, so a process keeps the last
+MEMO_SIZE topics it computed, keyed by a digest of exactly those: a study runs several scan-fed filters on the same
+scans (every case that leaves the laser alone), and each gets a copy of one matching instead of its own.
 """
 from __future__ import annotations
+
+import hashlib
+import threading
+from collections import OrderedDict
 
 import numpy as np
 
@@ -16,6 +24,9 @@ from graphfuse.scanmatch.icp import IcpParams, IcpResult, icp, prepare, scan_poi
 from graphfuse.topics import resolve_topic
 
 UNUSED_VARIANCE = 1e6     # twist rows the scan matcher does not measure (vz, wx, wy)
+MEMO_SIZE = 4
+_memo: OrderedDict[bytes, Topic] = OrderedDict()
+_memo_lock = threading.Lock()
 
 
 def scan_points_of(topic: Topic, i: int, base_T_laser: np.ndarray) -> np.ndarray:
@@ -76,7 +87,39 @@ def scan_match_topic(rec: Recording, scan: str = "", base_frame: str = "base_lin
                      min_sigma_xy: float = 1e-3, min_sigma_yaw: float = 1e-3) -> Topic:
     """The consecutive-scan increments as a TwistWithCovarianceStamped topic (failed matches left out).
     The same added floor as the smoother's scan factors (smoother config [scan] min_sigma_*), so that both
-    are fed the same evidence."""
+    are fed the same evidence. A copy of the memo's topic when these scans were matched with these settings."""
+    name_in = resolve_topic(rec, "scan", scan, where="scan matcher", option="the scan option")
+    topic = rec[name_in]
+    frames = sorted(set(topic.frame_id.tolist()))
+    T = rec.static_tf().lookup(base_frame, frames[0])     # raises naming the frames when missing
+    key = _digest(topic, T, (base_frame, params or IcpParams(), name, min_sigma_xy, min_sigma_yaw))
+    with _memo_lock:
+        hit = _memo.get(key)
+        if hit is not None:
+            _memo.move_to_end(key)
+            return hit.copy()
+    out = _increments_topic(rec, scan, base_frame, params, name, min_sigma_xy, min_sigma_yaw)
+    with _memo_lock:
+        _memo[key] = out.copy()
+        while len(_memo) > MEMO_SIZE:
+            _memo.popitem(last=False)
+    return out
+
+
+def _digest(topic: Topic, base_T_laser: np.ndarray, settings: tuple) -> bytes:
+    """What the increments depend on: the scans' stamps, frames and every array of theirs, the mount, the settings."""
+    h = hashlib.blake2b(digest_size=20)
+    arrays = [("stamp", topic.stamp), ("frame_id", topic.frame_id), ("mount", base_T_laser)]
+    for label, a in arrays + sorted(topic.data.items()):
+        a = np.ascontiguousarray(a)
+        h.update(f"{label}{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    h.update(repr(settings).encode())
+    return h.digest()
+
+
+def _increments_topic(rec: Recording, scan: str, base_frame: str, params: IcpParams | None, name: str,
+                      min_sigma_xy: float, min_sigma_yaw: float) -> Topic:
     stamps, dts, results = match_consecutive(rec, scan, base_frame, params)
     keep, lin, ang, cov = [], [], [], []
     for i, (res, dt) in enumerate(zip(results, dts)):
