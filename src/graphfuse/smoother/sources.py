@@ -274,6 +274,8 @@ class Standstill:
                 tw = self.w.twist[j]
                 votes.append(bool(np.all(np.hypot(tw[:, 0], tw[:, 1]) <= c["max_speed"])
                                   and np.all(np.abs(tw[:, 2]) <= c["max_yaw_rate"])))
+                if not votes[-1]:           # the wheels say it moves: the IMU's vote cannot change that
+                    return False
         if self.imu is not None:
             lo, hi = np.searchsorted(self.imu.t, (a, b), side="right")      # samples in (a, b], no full scan
             if hi - lo >= 3:
