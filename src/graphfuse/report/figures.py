@@ -191,12 +191,6 @@ def _text_wh(s: str, size: float) -> tuple[float, float]:
     return float(w), float(max(h, r.get_text_width_height_descent("lp", prop, False)[1]))
 
 
-def _size(key: str) -> float:
-    from matplotlib import font_manager, rcParams
-    v = rcParams[key]
-    return float(font_manager.FontProperties(size=v).get_size_in_points())
-
-
 def _tick_strings(axis, minor: bool = False) -> list[str]:
     """The labels of the major (minor) ticks the axis will draw (those inside its view)."""
     locs = np.asarray(axis.get_minorticklocs() if minor else axis.get_majorticklocs(), float)
@@ -206,10 +200,6 @@ def _tick_strings(axis, minor: bool = False) -> list[str]:
     tol = 1e-9 * max(abs(hi - lo), abs(hi), abs(lo), 1e-300)
     labels = (axis.get_minor_formatter() if minor else axis.get_major_formatter()).format_ticks(locs)
     return [s for v, s in zip(locs, labels) if lo - tol <= v <= hi + tol and s]
-
-
-def _title_text(ax) -> str:
-    return ax.get_title("left") or ax.get_title("center") or ax.get_title("right")
 
 
 class _InView:
@@ -308,9 +298,6 @@ class _Panels:
                 if (r + 1, c) in cells:
                     ax.tick_params(labelbottom=False)
         out = rcParams["xtick.major.size"] + rcParams["xtick.major.pad"]         # 3.5 + 3.5: the tick and its pad
-        tick_h = _text_wh("0", _size("xtick.labelsize"))[1]
-        label_h = _text_wh("lp", _size("axes.labelsize"))[1] + rcParams["axes.labelpad"]
-        title_h = _text_wh("lp", _size("axes.titlesize"))[1] + rcParams["axes.titlepad"]
         renderer = fig.canvas.get_renderer()
         legend_h = sum(lg.get_window_extent(renderer).height + lg.borderaxespad * lg.prop.get_size_in_points()
                        for lg in fig.legends if lg is not side_legend)
@@ -319,35 +306,49 @@ class _Panels:
             side_w = side_legend.get_window_extent(renderer).width + GAP
         note_h = note.get_window_extent(renderer).height + EDGE if note is not None else 0.0
 
+        # sizes from the panel's own texts (their font sizes are those in force when they were made)
+        def tick_size(axis):
+            return axis.majorTicks[0].label1.get_fontsize()
+
+        def label_h(axis):
+            return _text_wh("lp", axis.label.get_fontsize())[1] + axis.labelpad if axis.label.get_text() else 0.0
+
+        def title_h(ax):
+            return max((_text_wh("lp", t.get_fontsize())[1] + rcParams["axes.titlepad"]
+                        for t in (ax.title, ax._left_title, ax._right_title) if t.get_text()), default=0.0)
+
         def shows_x(ax):
             return ax.xaxis.get_tick_params()["labelbottom"]
 
-        def below(ax):              # points under the panel: tick marks, tick labels, the x label
-            return (out + tick_h if shows_x(ax) else rcParams["xtick.major.size"]) + (label_h if ax.get_xlabel()
-                                                                                     else 0.0)
+        def ticks_below(ax):        # points under the panel: tick marks and tick labels
+            return out + _text_wh("0", tick_size(ax.xaxis))[1] if shows_x(ax) else rcParams["xtick.major.size"]
+
+        def below(ax):              # and the x label
+            return ticks_below(ax) + label_h(ax.xaxis)
 
         def ytick_w(ax):
             if not ax.yaxis.get_tick_params()["labelleft"]:
                 return rcParams["ytick.major.size"]
-            size = _size("ytick.labelsize")
+            size = tick_size(ax.yaxis)
             return out + max((_text_wh(s, size)[0] for s in _tick_strings(ax.yaxis)), default=0.0)
 
         for _ in range(2):          # twice: a panel with a fixed aspect sets its limits (and tick labels) by its box
             cols = range(self.ncols)
             yw = [max((ytick_w(ax) for (r, c), ax in cells.items() if c == k), default=0.0) for k in cols]
-            yl = [label_h if any(ax.get_ylabel() for (r, c), ax in cells.items() if c == k) else 0.0 for k in cols]
+            yl = [max((label_h(ax.yaxis) for (r, c), ax in cells.items() if c == k), default=0.0) for k in cols]
             left = [yw[k] + yl[k] for k in cols]
             gaps = [self.beside.get(k, 0.0) + GAP + left[k + 1] for k in range(self.ncols - 1)]
             x0 = EDGE + left[0]
             x1 = W - EDGE - max(self.beside.get(self.ncols - 1, 0.0), GAP - EDGE) - right - side_w
             widths = (x1 - x0 - sum(gaps)) * self.ratios / self.ratios.sum()
             xs = x0 + np.concatenate([[0.0], np.cumsum(widths[:-1] + np.asarray(gaps))])
-            titled = [any(_title_text(ax) for (r, c), ax in cells.items() if r == k) for k in range(self.nrows)]
+            titles = [max((title_h(ax) for (r, c), ax in cells.items() if r == k), default=0.0)
+                      for k in range(self.nrows)]
             under = [max((below(ax) for (r, c), ax in cells.items() if r == k and (r + 1, c) in cells), default=0.0)
                      for k in range(self.nrows)]
             last = max((below(ax) for (r, c), ax in cells.items() if r == self.nrows - 1), default=0.0)
-            top_pad = legend_h + (title_h if titled[0] else 0.0) + EDGE
-            vgaps = [under[k] + (title_h if titled[k + 1] else 0.0) + EDGE for k in range(self.nrows - 1)]
+            top_pad = legend_h + titles[0] + EDGE
+            vgaps = [under[k] + titles[k + 1] + EDGE for k in range(self.nrows - 1)]
             y1, y0 = H - top_pad, EDGE + note_h + last
             height = (y1 - y0 - sum(vgaps)) / self.nrows
             tops = y1 - np.concatenate([[0.0], np.cumsum(height + np.asarray(vgaps))])
@@ -358,9 +359,9 @@ class _Panels:
                 break
         from matplotlib.transforms import ScaledTranslation
         for (r, c), ax in cells.items():        # labelled or not: else each draw measures the tick labels to place them
-            dy = (out + tick_h if shows_x(ax) else rcParams["xtick.major.size"]) + rcParams["axes.labelpad"]
+            dy = ticks_below(ax) + ax.xaxis.labelpad
             ax.xaxis.set_label_coords(0.5, 0.0, ax.transAxes + ScaledTranslation(0, -dy / 72, fig.dpi_scale_trans))
-            dx = yw[c] + rcParams["axes.labelpad"]
+            dx = yw[c] + ax.yaxis.labelpad
             ax.yaxis.set_label_coords(0.0, 0.5, ax.transAxes + ScaledTranslation(-dx / 72, 0, fig.dpi_scale_trans))
         if side_legend is not None:
             side_legend.set_bbox_to_anchor((1.0, y1 / H), transform=fig.transFigure)
@@ -375,11 +376,11 @@ def _colorbar_beside(panels: _Panels, cax, shrink: float = 0.9, width: float = 1
     from matplotlib import rcParams
     fig = panels.fig
     W, H = fig.get_figwidth() * 72.0, fig.get_figheight() * 72.0
-    size = _size("ytick.labelsize")
+    size = cax.yaxis.majorTicks[0].label1.get_fontsize()
     lab_w = max((_text_wh(s, size)[0] for minor in (False, True) for s in _tick_strings(cax.yaxis, minor)),
                 default=0.0)
-    need = width + rcParams["ytick.major.size"] + rcParams["ytick.major.pad"] + lab_w + rcParams["axes.labelpad"] \
-        + _text_wh("lp", _size("axes.labelsize"))[1] + EDGE
+    need = width + rcParams["ytick.major.size"] + rcParams["ytick.major.pad"] + lab_w + cax.yaxis.labelpad \
+        + _text_wh("lp", cax.yaxis.label.get_fontsize())[1] + EDGE
     x0, y0, x1, y1 = panels.arrange(right=need, **arrange)
     h = shrink * (y1 - y0)
     cax.set_position(((x1 + GAP) / W, (0.5 * (y0 + y1) - 0.5 * h) / H, width / W, h / H))

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from graphfuse.findings import NOMINAL, TRUTH_CASE, TRUTH_ESTIMATOR, navigation_anchor
-from graphfuse.report.figures import COLORS, _plt, _png, _thin
+from graphfuse.report.figures import COLORS, _figure, _Panels, _png, _thin
 
 NS = 1_000_000_000
 
@@ -79,15 +79,12 @@ def fig_mission(runs: list[_Run], truth: _Run | None, cases: list[str], estimato
     nrows = -(-len(cases) // ncols)
     w = 12.0 / ncols
     h = w * (hi[1] - lo[1]) / (hi[0] - lo[0]) + 0.5
-    plt = _plt()
-    fig, axes = plt.subplots(nrows, ncols, figsize=(12.0, h * nrows + 0.6), squeeze=False, layout="constrained")
+    fig = _figure(12.0, h * nrows + 0.6)
+    panels = _Panels(fig, nrows, ncols)
     th = np.linspace(0, 2 * np.pi, 100)
     colour = {e: COLORS[i % len(COLORS)] for i, e in enumerate(estimators)}
-    for k, ax in enumerate(axes.flat):
-        if k >= len(cases):
-            ax.set_visible(False)
-            continue
-        case = cases[k]
+    for k, case in enumerate(cases):
+        ax = panels.add(k // ncols, k % ncols)
         if world:
             for x0, y0, x1, y1 in world.get("walls", []):
                 ax.plot([x0, x1], [y0, y1], "-", color="0.3", lw=2.0)
@@ -124,6 +121,7 @@ def fig_mission(runs: list[_Run], truth: _Run | None, cases: list[str], estimato
         ax.set_title(f"{case} (seed {seed})")
         ax.grid(alpha=0.25)
         ax.legend(fontsize=6.5, loc="best", framealpha=0.7)
+    panels.arrange(inner_x=True)
     return _png(fig)
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from graphfuse.report.figures import COLORS, _plt, _png, _thin
+from graphfuse.report.figures import COLORS, _figure, _Panels, _png, _thin
 
 NS = 1_000_000_000
 
@@ -76,11 +76,12 @@ def fig_recorded_trajectories(jobs: list[_Job], target: list[float] | None, tole
                               reference_label: str) -> str:
     """x-y trajectories (online solid, smoothed dashed), the reference trajectory, and the target with its
     tolerance circle; the right panel zooms on the target."""
-    plt = _plt()
-    panels = 2 if target is not None else 1
-    fig, axes = plt.subplots(1, panels, figsize=(6.2 * panels, 5.0), squeeze=False, layout="constrained")
+    n = 2 if target is not None else 1
+    fig = _figure(6.2 * n, 5.0)
+    panels = _Panels(fig, 1, n)
     ref = next((j.reference_pose() for j in jobs if len(j.reference_pose())), np.zeros((0, 6)))
-    for a, ax in enumerate(axes[0]):
+    for a in range(n):
+        ax = panels.add(0, a)
         if len(ref):
             k = _thin(len(ref))
             ax.plot(ref[k, 0], ref[k, 1], "k-", lw=2.2, alpha=0.4, label=reference_label)
@@ -113,6 +114,7 @@ def fig_recorded_trajectories(jobs: list[_Job], target: list[float] | None, tole
             ax.set_aspect("equal", adjustable="datalim")
             ax.set_title("trajectories (x-y)")
             ax.legend(fontsize=7)
+    panels.arrange(inner_x=True)
     return _png(fig)
 
 
@@ -122,13 +124,14 @@ def fig_recorded_innovations(jobs: list[_Job]) -> str | None:
     sensors = sorted({s for j in jobs if j.log.innovations is not None for s in j.log.innovations.sensor.tolist()})
     if not sensors:
         return None
-    plt = _plt()
-    fig, axes = plt.subplots(len(sensors), len(jobs), figsize=(6.0 * len(jobs), 2.4 * len(sensors) + 0.6),
-                             squeeze=False, sharex=True, layout="constrained")
+    fig = _figure(6.0 * len(jobs), 2.4 * len(sensors) + 0.6)
+    panels = _Panels(fig, len(sensors), len(jobs))
+    first = None
     for c, j in enumerate(jobs):
         inn = j.log.innovations
         for r, sensor in enumerate(sensors):
-            ax = axes[r, c]
+            ax = panels.add(r, c, sharex=first)
+            first = first or ax
             ax.set_title(f"{j.row['estimator']}: {sensor} innovation / √S", fontsize=9)
             ax.grid(alpha=0.3)
             ax.axhline(2, color="0.4", lw=0.8, ls="--")
@@ -159,6 +162,7 @@ def fig_recorded_innovations(jobs: list[_Job]) -> str | None:
                 ax.legend(fontsize=7, loc="upper left", markerscale=4)
             if r == len(sensors) - 1:
                 ax.set_xlabel("t (s)")
+    panels.arrange()                # one time axis: its tick labels under the bottom row
     return _png(fig)
 
 
