@@ -190,6 +190,45 @@ def _nothing_cut(fig) -> None:
         assert bb.x0 >= -1 and bb.y0 >= -1 and bb.x1 <= w + 1 and bb.y1 <= h + 1, (name, bb, w, h)
 
 
+def _text_boxes(ax, r) -> list:
+    """(text, window box) of what a panel writes: titles, axis labels, notes, legend and the tick labels it draws
+    (those along its side: the others lie outside the view and are not drawn)."""
+    from matplotlib.text import Text
+    texts = [c for c in ax.get_children() if isinstance(c, Text)] + [ax.xaxis.label, ax.yaxis.label]
+    out = [(t.get_text(), t.get_window_extent(r)) for t in texts if t.get_visible() and t.get_text()]
+    for axis, lo, hi, mid in ((ax.xaxis, ax.bbox.x0, ax.bbox.x1, lambda b: 0.5 * (b.x0 + b.x1)),
+                              (ax.yaxis, ax.bbox.y0, ax.bbox.y1, lambda b: 0.5 * (b.y0 + b.y1))):
+        for t in axis.get_ticklabels() + axis.get_ticklabels(minor=True):
+            if t.get_visible() and t.get_text():
+                bb = t.get_window_extent(r)
+                if lo - 1 <= mid(bb) <= hi + 1:
+                    out.append((t.get_text(), bb))
+    if ax.get_legend():
+        out.append(("legend", ax.get_legend().get_window_extent(r)))
+    return out
+
+
+def _nothing_overlaps(fig) -> None:
+    """No text of a panel lies on another panel or on another panel's texts, and the figure legend and notes lie
+    on no panel and no panel's text: the fixed layout leaves room for every label."""
+    fig.canvas.draw()
+    r = fig.canvas.get_renderer()
+
+    def hit(a, b):
+        return a.x0 < b.x1 - 0.5 and b.x0 < a.x1 - 0.5 and a.y0 < b.y1 - 0.5 and b.y0 < a.y1 - 0.5
+    panels = [(ax, _text_boxes(ax, r)) for ax in fig.axes]
+    figure = [("legend", lg.get_window_extent(r)) for lg in fig.legends]
+    figure += [(t.get_text()[:30], t.get_window_extent(r)) for t in fig.texts if t.get_text()]
+    for i, (ax, texts) in enumerate(panels):
+        for name, bb in texts:
+            for j, (other, others) in enumerate(panels):
+                if j != i:
+                    assert not hit(bb, other.bbox), (name, ax.get_title(), "on the panel", other.get_title())
+                    assert not any(hit(bb, b2) for _, b2 in others), (name, ax.get_title(), other.get_title())
+        for name, bb in figure:
+            assert not hit(bb, ax.bbox) and not any(hit(bb, b2) for _, b2 in texts), (name, ax.get_title())
+
+
 def test_innovation_and_nis_panels_only_for_the_sensors_an_estimator_has():
     from graphfuse.report.figures import draw_innovations
     jobs = [_fake_job("a", {"/imu/data": ["vyaw", "_", "_"], "/wheel/odom": ["vx", "vy", "vyaw"]}),
@@ -201,6 +240,7 @@ def test_innovation_and_nis_panels_only_for_the_sensors_an_estimator_has():
     assert all(_has_data(ax) for ax in panels)
     assert not any(" c " in ax.get_title() or ax.get_title().startswith("c ") for ax in panels)
     _nothing_cut(fig)
+    _nothing_overlaps(fig)
 
 
 def test_trajectory_small_multiples_with_the_legend_outside_the_data():
@@ -212,6 +252,7 @@ def test_trajectory_small_multiples_with_the_legend_outside_the_data():
     assert all(ax.get_legend() is None for ax in panels) and fig.legends        # one figure legend, outside
     assert any(ax.get_label() == "<colorbar>" for ax in fig.axes)
     _nothing_cut(fig)
+    _nothing_overlaps(fig)
 
 
 def test_bias_panel_is_zoomed_on_the_truth_and_marks_a_runaway_estimate():
@@ -234,6 +275,7 @@ def test_bias_panel_is_zoomed_on_the_truth_and_marks_a_runaway_estimate():
     assert lo < 0.5 and hi > 5 + 2.8                             # the start-up transient and the settled band
     assert any("leaves below" in t.get_text() for t in panels[1].texts)
     _nothing_cut(fig)
+    _nothing_overlaps(fig)
     lo, hi, settled = bias_window(np.full(10, 5.0), np.full(10, 5.0), np.full(10, 0.7))
     assert settled == 0.7 and lo < 5 - 4 * 0.7 and hi > 5 + 4 * 0.7 and hi - lo < 8 * 0.7 * 1.2
 
@@ -247,3 +289,4 @@ def test_no_figure_of_the_report_has_an_empty_panel(report):
             assert fig is not None, (fault, draw.__name__)
             assert all(_has_data(ax) for ax in _data_panels(fig)), (fault, draw.__name__)
             _nothing_cut(fig)
+            _nothing_overlaps(fig)
