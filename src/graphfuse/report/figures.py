@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import base64
 import functools
+import gc
 import io
 import json
 import math
@@ -102,6 +103,23 @@ def png_bytes(fig, colors: int | None = None) -> bytes:
     out = io.BytesIO()
     q.save(out, format="PNG", compress_level=8)     # 9 takes 2.5x the time for 1 % less
     return out.getvalue()
+
+
+def _one_collection(f):
+    """Run a figure function with Python's cyclic garbage collector paused, then collect the young generations
+    once: a figure is some 10^5 objects in reference cycles, which the collector would otherwise scan several
+    times while they are alive (a fifth of the report's time); once the figure is closed they are garbage."""
+    @functools.wraps(f)
+    def run(*args, **kwargs):
+        was = gc.isenabled()
+        gc.disable()
+        try:
+            return f(*args, **kwargs)
+        finally:
+            if was:
+                gc.enable()
+            gc.collect(1)
+    return run
 
 
 def _png(fig, colors: int | None = None) -> str | None:
@@ -500,6 +518,7 @@ def _clip_view(ax, truth: np.ndarray, est: np.ndarray) -> None:
                 va="bottom", ha="left", bbox={"fc": "white", "ec": "none", "alpha": 0.7, "pad": 1})
 
 
+@_one_collection
 def fig_trajectory(jobs: list[JobData]) -> str | None:
     return _png(draw_trajectory(jobs), PALETTE_GRADIENT)
 
@@ -552,6 +571,7 @@ def draw_errors(jobs: list[JobData], confidence: float = 0.95):
     return fig
 
 
+@_one_collection
 def fig_errors(jobs: list[JobData]) -> str | None:
     return _png(draw_errors(jobs))
 
@@ -668,6 +688,7 @@ def draw_innovations(jobs: list[JobData], confidence: float = 0.95, pairs_per_ro
     return fig
 
 
+@_one_collection
 def fig_innovations(jobs: list[JobData]) -> str | None:
     return _png(draw_innovations(jobs))
 
@@ -787,6 +808,7 @@ def _mark_leaving(ax, t: np.ndarray, b: np.ndarray, lo: float, hi: float) -> Non
                 bbox={"fc": "white", "ec": "none", "alpha": 0.8, "pad": 1})
 
 
+@_one_collection
 def fig_bias(jobs: list[JobData]) -> str | None:
     return _png(draw_bias(jobs))
 
@@ -827,6 +849,7 @@ def draw_particle_cloud(jobs: list[JobData]):
     return fig
 
 
+@_one_collection
 def fig_particle_cloud(jobs: list[JobData]) -> str | None:
     return _png(draw_particle_cloud(jobs))
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from graphfuse.findings import NOMINAL, TRUTH_CASE, TRUTH_ESTIMATOR, navigation_anchor
-from graphfuse.report.figures import COLORS, _figure, _Panels, _png, _thin
+from graphfuse.report.figures import COLORS, _figure, _Panels, _png, _thin, _one_collection
 
 NS = 1_000_000_000
 
@@ -65,6 +65,7 @@ def _view(runs: list[_Run], goals: np.ndarray, margin: float = 1.2):
         np.minimum(np.maximum(hi, allp.max(axis=0) + 0.3), hi + 3.0)
 
 
+@_one_collection
 def fig_mission(runs: list[_Run], truth: _Run | None, cases: list[str], estimators: list[str], world: dict | None,
                 seed) -> str | None:
     """One panel per case: the true paths on each estimator's belief, the truth-driven path, goals and tolerance."""

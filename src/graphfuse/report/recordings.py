@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from graphfuse.report.figures import COLORS, _figure, _Panels, _png, _thin
+from graphfuse.report.figures import COLORS, _figure, _Panels, _png, _thin, _one_collection
 
 NS = 1_000_000_000
 
@@ -72,6 +72,7 @@ def _table(head: list[str], body: list[list[str]], cls: str) -> str:
     return "\n".join(out) + "</table>"
 
 
+@_one_collection
 def fig_recorded_trajectories(jobs: list[_Job], target: list[float] | None, tolerance: float | None,
                               reference_label: str) -> str:
     """x-y trajectories (online solid, smoothed dashed), the reference trajectory, and the target with its
@@ -118,6 +119,7 @@ def fig_recorded_trajectories(jobs: list[_Job], target: list[float] | None, tole
     return _png(fig)
 
 
+@_one_collection
 def fig_recorded_innovations(jobs: list[_Job]) -> str | None:
     """Per sensor (rows) and estimator (columns): each innovation component normalised by its sqrt(S) against
     time, with the +-2 band (an honest filter keeps about 95 % inside)."""
