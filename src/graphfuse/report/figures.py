@@ -249,11 +249,12 @@ def _locator(n: int, log: bool = False, steps=(1, 2, 2.5, 5, 10)):
     return logl(numticks=n) if log else maxn(n, steps=list(steps))
 
 
-def _few_ticks(ax, nx: int = 5, ny: int = 4) -> None:
-    """At most nx + 1 and ny + 1 labelled ticks (inside the view, round steps) and no minor ticks: enough to
-    read, and ticks are most of the drawing's time."""
+def _few_ticks(ax, nx: int = 5, ny: int = 4, xsteps=(1, 2, 2.5, 3, 5, 10)) -> None:
+    """At most nx + 1 and ny + 1 labelled ticks (inside the view, round steps: on x also 3, so a 140 s run gets
+    0, 30, ..., 120 rather than 0, 50, 100) and no minor ticks: enough to read, and ticks are most of the drawing's
+    time."""
     from matplotlib.ticker import NullLocator
-    for axis, n, steps in ((ax.xaxis, nx, [1, 2, 5, 10]), (ax.yaxis, ny, [1, 2, 2.5, 5, 10])):
+    for axis, n, steps in ((ax.xaxis, nx, xsteps), (ax.yaxis, ny, (1, 2, 2.5, 5, 10))):
         log = axis.get_scale() == "log"
         axis.set_major_locator(_locator(n + 1 if log else n, log, steps))
         axis.set_minor_locator(NullLocator())
@@ -451,7 +452,7 @@ def draw_trajectory(jobs: list[JobData], ncols: int = 3):
         panels = _Panels(fig, nrows, ncols)
         for i, j in enumerate(jobs):
             ax = panels.add(i // ncols, i % ncols)
-            _few_ticks(ax, 6, 5)
+            _few_ticks(ax, 6, 5, xsteps=(1, 2, 2.5, 5, 10))
             truth = _f(j.series["truth.pose"])[:, :2]
             truth = truth[np.isfinite(truth).all(axis=1)]
             ax.plot(truth[:, 0], truth[:, 1], "-", color="0.55", lw=3.0, alpha=0.5, zorder=1)
