@@ -1,11 +1,12 @@
 """Online IMU-wheel time offset (smoother time_offset.enabled) over seeds: offset error and ATE ratio to nominal.
 
     python benchmarks/bench_time_offset.py [--seeds 10] [--scenarios straight_turn_straight loop]
-        [--estimator smoother] [--offset 0.1]
+        [--estimator smoother] [--offset 0.1] [--faulted-only]
 
 Per scenario and seed: the nominal bag without the state (reference ATE), the nominal bag with it (estimate and
 sigma, ATE), the faulted bag (--time-offset imu=+offset) without and with it. Prints one row per run and the
-per-scenario mean / max |offset error| and ATE ratios. Not part of the test run.
+per-scenario mean / max |offset error| and ATE ratios. `--faulted-only` skips the nominal bag with the state (the
+costly run on loop; its estimate and ratio then read nan). Not part of the test run.
 """
 from __future__ import annotations
 
@@ -42,6 +43,7 @@ def main(argv=None) -> int:
     ap.add_argument("--scenarios", nargs="+", default=["straight_turn_straight", "loop"])
     ap.add_argument("--estimator", default="smoother")
     ap.add_argument("--offset", type=float, default=0.1)
+    ap.add_argument("--faulted-only", action="store_true", help="no run of the nominal bag with the state")
     a = ap.parse_args(argv)
     on = {"time_offset.enabled": True}
     for scen in a.scenarios:
@@ -52,11 +54,13 @@ def main(argv=None) -> int:
             truth = truth_from_recording(rec)
             bad = apply_faults(rec.copy(), [f"time-offset imu={a.offset:+.3f}"])
             nom, t_nom = run(a.estimator, rec)
-            nom_on, t_on = run(a.estimator, rec, **on)
+            nom_on, t_on = (None, float("nan")) if a.faulted_only else run(a.estimator, rec, **on)
             bad_off, _ = run(a.estimator, bad)
             bad_on, t_bad = run(a.estimator, bad, **on)
-            a0, a1, a2, a3 = ate(nom, truth), ate(nom_on, truth), ate(bad_off, truth), ate(bad_on, truth)
-            tn, tb = nom_on.meta["time_offset"], bad_on.meta["time_offset"]
+            a0, a2, a3 = ate(nom, truth), ate(bad_off, truth), ate(bad_on, truth)
+            a1 = ate(nom_on, truth) if nom_on is not None else float("nan")
+            tb = bad_on.meta["time_offset"]
+            tn = nom_on.meta["time_offset"] if nom_on is not None else {"final_s": float("nan"), "sigma_s": 1.0}
             err = tb["final_s"] - a.offset
             errs.append(abs(err))
             r_fault.append(a3 / a0)
