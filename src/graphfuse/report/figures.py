@@ -6,7 +6,7 @@ Figure (or None when there is nothing to draw), so tests can inspect the panels;
 
 Conventions, for every figure: small multiples (one panel per estimator, or per estimator and sensor), a panel is
 created only when it has data to show (no empty axes), legends sit outside the data (one figure legend above the
-panels), fault windows are shaded on every time axis. A fixed layout (`_Panels`) places the panels: margins and
+panels), fault windows are shaded on every time axis. A fixed layout (`layout.Panels`) places the panels: margins and
 gaps in points from STYLE's font sizes and the texts there are (tick label strings measured, not a layout pass
 over every artist, which was most of the drawing time); panels sharing one time range show its tick labels only
 on the bottom panel of each column. Ticks are few and only inside the view (each is a costly artist).
@@ -28,12 +28,12 @@ import numpy as np
 
 from graphfuse.estimate_log import EstimateLog
 from graphfuse.metrics import chi2_band
+from graphfuse.report.layout import DPI, Panels, colorbar_beside, few_ticks, measurer, same_x
 
 NS = 1_000_000_000
 MAX_POINTS = 1500          # per plotted line: enough for the eye, keeps the page small
 MAX_DOTS = 800             # per scattered series (innovations, NIS), plus its largest excursions
 MIN_UPDATES = 20           # a sensor with fewer innovations is named under the figure, not given panels
-DPI = 72
 PALETTE = 64               # colours in the quantised PNG (FASTOCTREE keeps thin lines true to colour); the
 PALETTE_GRADIENT = 128     # trajectory figure's colour scale needs more
 COLORS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive",
@@ -74,7 +74,7 @@ def _thin_keep(score: np.ndarray, limit: int | None = None) -> np.ndarray:
 
 
 def _figure(w: float, h: float, layout: str | None = None):
-    """A figure w x h inches drawn at DPI (one point is one pixel); its panels are placed by `_Panels.arrange`
+    """A figure w x h inches drawn at DPI (one point is one pixel); its panels are placed by `Panels.arrange`
     (`layout` only for a figure outside the report)."""
     plt = _plt()
     return plt.figure(figsize=(w, h), dpi=DPI, layout=layout, facecolor="white")
@@ -85,7 +85,7 @@ def _share_mathtext(fig) -> None:
     own, whose cache starts empty, and parsing a log axis's tick label (10$^{-3}$) takes ~70 ms."""
     r = fig.canvas.get_renderer()
     if hasattr(r, "mathtext_parser"):
-        r.mathtext_parser = _measurer().mathtext_parser
+        r.mathtext_parser = measurer().mathtext_parser
 
 
 def png_bytes(fig, colors: int | None = None) -> bytes:
@@ -176,7 +176,7 @@ def _window_handles(jobs) -> list:
 
 
 def _top_legend(fig, handles: list) -> None:
-    """One figure legend, centred above the panels (`_Panels.arrange` keeps its height free)."""
+    """One figure legend, centred above the panels (`Panels.arrange` keeps its height free)."""
     if handles:
         fig.legend(handles=handles, loc="upper center", ncols=len(handles), frameon=False)
 
@@ -184,225 +184,6 @@ def _top_legend(fig, handles: list) -> None:
 def _grid(n: int, ncols: int) -> tuple[int, int]:
     ncols = max(1, min(ncols, n))
     return math.ceil(n / ncols), ncols
-
-
-# ---------------------------------------------------------------- fixed layout
-
-GAP = 10.0                 # points between neighbouring panels' texts, and at the figure's edges: EDGE
-EDGE = 4.0
-
-
-@functools.lru_cache(maxsize=1)
-def _measurer():
-    from matplotlib.backends.backend_agg import RendererAgg
-    return RendererAgg(1, 1, DPI)         # measures texts; its mathtext parser (and cache) is lent to every figure
-
-
-@functools.lru_cache(maxsize=8192)
-def _text_wh(s: str, size: float) -> tuple[float, float]:
-    """Width and height (points) of a one-line text at `size` points as Agg lays it out at DPI: at least the
-    height of "lp", like matplotlib's own text boxes; mathtext (log tick labels) measured as such."""
-    from matplotlib import cbook
-    from matplotlib.font_manager import FontProperties
-    r, prop = _measurer(), FontProperties(size=size)
-    w, h, _ = r.get_text_width_height_descent(s, prop, bool(cbook.is_math_text(s)))
-    return float(w), float(max(h, r.get_text_width_height_descent("lp", prop, False)[1]))
-
-
-def _tick_strings(axis, minor: bool = False) -> list[str]:
-    """The labels of the major (minor) ticks the axis will draw (those inside its view)."""
-    locs = np.asarray(axis.get_minorticklocs() if minor else axis.get_majorticklocs(), float)
-    if not len(locs):
-        return []
-    lo, hi = sorted(axis.get_view_interval())
-    tol = 1e-9 * max(abs(hi - lo), abs(hi), abs(lo), 1e-300)
-    labels = (axis.get_minor_formatter() if minor else axis.get_major_formatter()).format_ticks(locs)
-    return [s for v, s in zip(locs, labels) if lo - tol <= v <= hi + tol and s]
-
-
-class _InView:
-    """A tick locator returning only the ticks inside the view: matplotlib makes a tick object (two marks, a
-    grid line and two labels, the drawing's dearest part) for every location a locator returns, drawn or not."""
-
-    def tick_values(self, vmin, vmax):
-        locs = np.asarray(super().tick_values(vmin, vmax))
-        lo, hi = min(vmin, vmax), max(vmin, vmax)
-        tol = 1e-9 * max(hi - lo, abs(hi), abs(lo), 1e-300)
-        return locs[(locs >= lo - tol) & (locs <= hi + tol)]
-
-
-@functools.lru_cache(maxsize=1)
-def _in_view_locators() -> tuple[type, type]:
-    from matplotlib.ticker import LogLocator, MaxNLocator
-
-    class InViewMaxN(_InView, MaxNLocator):
-        pass
-
-    class InViewLog(_InView, LogLocator):
-        pass
-    return InViewMaxN, InViewLog
-
-
-def _locator(n: int, log: bool = False, steps=(1, 2, 2.5, 5, 10)):
-    """At most n + 1 ticks at round steps (a log axis: n decades), inside the view."""
-    maxn, logl = _in_view_locators()
-    return logl(numticks=n) if log else maxn(n, steps=list(steps))
-
-
-def _few_ticks(ax, nx: int = 5, ny: int = 4, xsteps=(1, 2, 2.5, 3, 5, 10)) -> None:
-    """At most nx + 1 and ny + 1 labelled ticks (inside the view, round steps: on x also 3, so a 140 s run gets
-    0, 30, ..., 120 rather than 0, 50, 100) and no minor ticks: enough to read, and ticks are most of the drawing's
-    time."""
-    from matplotlib.ticker import NullLocator
-    for axis, n, steps in ((ax.xaxis, nx, xsteps), (ax.yaxis, ny, (1, 2, 2.5, 5, 10))):
-        log = axis.get_scale() == "log"
-        axis.set_major_locator(_locator(n + 1 if log else n, log, steps))
-        axis.set_minor_locator(NullLocator())
-
-
-def _same_x(fig) -> None:
-    """One time range on every panel (set, not shared), and few ticks on each."""
-    axes = [ax for ax in fig.axes if ax.get_label() != "<colorbar>"]
-    for ax in axes:
-        _few_ticks(ax)
-    lo = min((ax.dataLim.x0 for ax in axes if np.isfinite(ax.dataLim.x0)), default=None)
-    hi = max((ax.dataLim.x1 for ax in axes if np.isfinite(ax.dataLim.x1)), default=None)
-    if lo is not None and hi is not None and hi > lo:
-        pad = 0.02 * (hi - lo)
-        for ax in axes:
-            ax.set_xlim(lo - pad, hi + pad)
-
-
-class _Panels:
-    """Panels in a grid at fixed places: the margins and gaps are sized in points (one point is one pixel at
-    DPI) from the fonts in STYLE and the texts that are there: tick labels (their strings measured, no layout
-    pass over the artists), axis labels, titles, legends beside a panel, the figure legend above and a note
-    below. Panels of a column have one width, rows one height; axis labels sit at a fixed distance from their
-    panel (aligned along a row or column)."""
-
-    def __init__(self, fig, nrows: int, ncols: int, width_ratios=None):
-        self.fig, self.nrows, self.ncols = fig, nrows, ncols
-        self.ratios = np.asarray(width_ratios or [1.0] * ncols, float)
-        self.cells: dict[tuple[int, int], object] = {}
-        self.beside: dict[int, float] = {}         # column -> points its panels' legends need on their right
-
-    def add(self, r: int, c: int, **kw):
-        ax = self.fig.add_axes((0.0, 0.0, 1.0, 1.0), **kw)
-        self.cells[r, c] = ax
-        return ax
-
-    def names_beside(self, ax, c: int, names: list[tuple[str, str]], size: float = 6.0) -> None:
-        """A legend of (name, colour) pairs outside the panel's right edge from its top, each "● name" in its
-        colour: a text each, a fraction of a legend's drawing time."""
-        from matplotlib.transforms import ScaledTranslation
-        w = 0.0
-        for i, (name, color) in enumerate(names):
-            s = f"● {name}"
-            at = ax.transAxes + ScaledTranslation(2 / 72, -i * 1.3 * size / 72, self.fig.dpi_scale_trans)
-            ax.text(1.0, 1.0, s, transform=at, fontsize=size, color=color, va="top", ha="left")
-            w = max(w, 2 + _text_wh(s, size)[0])
-        self.beside[c] = max(self.beside.get(c, 0.0), w)
-
-    def arrange(self, inner_x: bool = False, right: float = 0.0, side_legend=None, note=None) -> tuple[float, ...]:
-        """Place the panels. Unless `inner_x`, a panel with another right below it shows no x tick labels (for
-        panels that all show the same time range); `right` points are kept free on the right (a colourbar), a figure
-        `side_legend` goes at the top right and a `note` (a figure text) under the panels. Returns the panels'
-        block (left, bottom, right, top), in points."""
-        from matplotlib import rcParams
-        fig = self.fig
-        W, H = fig.get_figwidth() * 72.0, fig.get_figheight() * 72.0
-        cells = self.cells
-        if not inner_x:
-            for (r, c), ax in cells.items():
-                if (r + 1, c) in cells:
-                    ax.tick_params(labelbottom=False)
-        out = rcParams["xtick.major.size"] + rcParams["xtick.major.pad"]         # 3.5 + 3.5: the tick and its pad
-        renderer = fig.canvas.get_renderer()
-        legend_h = sum(lg.get_window_extent(renderer).height + lg.borderaxespad * lg.prop.get_size_in_points()
-                       for lg in fig.legends if lg is not side_legend)
-        side_w = 0.0
-        if side_legend is not None:
-            side_w = side_legend.get_window_extent(renderer).width + GAP
-        note_h = note.get_window_extent(renderer).height + EDGE if note is not None else 0.0
-
-        # sizes from the panel's own texts (their font sizes are those in force when they were made)
-        def tick_size(axis):
-            return axis.majorTicks[0].label1.get_fontsize()
-
-        def label_h(axis):
-            return _text_wh("lp", axis.label.get_fontsize())[1] + axis.labelpad if axis.label.get_text() else 0.0
-
-        def title_h(ax):
-            return max((_text_wh("lp", t.get_fontsize())[1] + rcParams["axes.titlepad"]
-                        for t in (ax.title, ax._left_title, ax._right_title) if t.get_text()), default=0.0)
-
-        def shows_x(ax):
-            return ax.xaxis.get_tick_params()["labelbottom"]
-
-        def ticks_below(ax):        # points under the panel: tick marks and tick labels
-            return out + _text_wh("0", tick_size(ax.xaxis))[1] if shows_x(ax) else rcParams["xtick.major.size"]
-
-        def below(ax):              # and the x label
-            return ticks_below(ax) + label_h(ax.xaxis)
-
-        def ytick_w(ax):
-            if not ax.yaxis.get_tick_params()["labelleft"]:
-                return rcParams["ytick.major.size"]
-            size = tick_size(ax.yaxis)
-            return out + max((_text_wh(s, size)[0] for s in _tick_strings(ax.yaxis)), default=0.0)
-
-        for _ in range(2):          # twice: a panel with a fixed aspect sets its limits (and tick labels) by its box
-            cols = range(self.ncols)
-            yw = [max((ytick_w(ax) for (r, c), ax in cells.items() if c == k), default=0.0) for k in cols]
-            yl = [max((label_h(ax.yaxis) for (r, c), ax in cells.items() if c == k), default=0.0) for k in cols]
-            left = [yw[k] + yl[k] for k in cols]
-            gaps = [self.beside.get(k, 0.0) + GAP + left[k + 1] for k in range(self.ncols - 1)]
-            x0 = EDGE + left[0]
-            x1 = W - EDGE - max(self.beside.get(self.ncols - 1, 0.0), GAP - EDGE) - right - side_w
-            widths = (x1 - x0 - sum(gaps)) * self.ratios / self.ratios.sum()
-            xs = x0 + np.concatenate([[0.0], np.cumsum(widths[:-1] + np.asarray(gaps))])
-            titles = [max((title_h(ax) for (r, c), ax in cells.items() if r == k), default=0.0)
-                      for k in range(self.nrows)]
-            under = [max((below(ax) for (r, c), ax in cells.items() if r == k and (r + 1, c) in cells), default=0.0)
-                     for k in range(self.nrows)]
-            last = max((below(ax) for (r, c), ax in cells.items() if r == self.nrows - 1), default=0.0)
-            top_pad = legend_h + titles[0] + EDGE
-            vgaps = [under[k] + titles[k + 1] + EDGE for k in range(self.nrows - 1)]
-            y1, y0 = H - top_pad, EDGE + note_h + last
-            height = (y1 - y0 - sum(vgaps)) / self.nrows
-            tops = y1 - np.concatenate([[0.0], np.cumsum(height + np.asarray(vgaps))])
-            for (r, c), ax in cells.items():
-                ax.set_position((xs[c] / W, (tops[r] - height) / H, widths[c] / W, height / H))
-                ax.apply_aspect()
-            if all(ytick_w(ax) <= yw[c] for (r, c), ax in cells.items()):
-                break
-        from matplotlib.transforms import ScaledTranslation
-        for (r, c), ax in cells.items():        # labelled or not: else each draw measures the tick labels to place them
-            dy = ticks_below(ax) + ax.xaxis.labelpad
-            ax.xaxis.set_label_coords(0.5, 0.0, ax.transAxes + ScaledTranslation(0, -dy / 72, fig.dpi_scale_trans))
-            dx = yw[c] + ax.yaxis.labelpad
-            ax.yaxis.set_label_coords(0.0, 0.5, ax.transAxes + ScaledTranslation(-dx / 72, 0, fig.dpi_scale_trans))
-        if side_legend is not None:
-            side_legend.set_bbox_to_anchor((1.0, y1 / H), transform=fig.transFigure)
-        if note is not None:
-            note.set(x=0.5, y=EDGE / H, va="bottom", ha="center")
-        return x0, y0, x1, y1
-
-
-def _colorbar_beside(panels: _Panels, cax, shrink: float = 0.9, width: float = 10.0, **arrange) -> None:
-    """Arrange the panels (`arrange`: _Panels.arrange's arguments) and place a colourbar's axes right of them,
-    `shrink` of their height and centred on them, with room for its tick labels and label."""
-    from matplotlib import rcParams
-    fig = panels.fig
-    W, H = fig.get_figwidth() * 72.0, fig.get_figheight() * 72.0
-    size = cax.yaxis.majorTicks[0].label1.get_fontsize()
-    lab_w = max((_text_wh(s, size)[0] for minor in (False, True) for s in _tick_strings(cax.yaxis, minor)),
-                default=0.0)
-    need = width + rcParams["ytick.major.size"] + rcParams["ytick.major.pad"] + lab_w + cax.yaxis.labelpad \
-        + _text_wh("lp", cax.yaxis.label.get_fontsize())[1] + EDGE
-    x0, y0, x1, y1 = panels.arrange(right=need, **arrange)
-    h = shrink * (y1 - y0)
-    cax.set_position(((x1 + GAP) / W, (0.5 * (y0 + y1) - 0.5 * h) / H, width / W, h / H))
 
 
 def _f(a) -> np.ndarray:
@@ -449,10 +230,10 @@ def draw_trajectory(jobs: list[JobData], ncols: int = 3):
     aspect = float(np.clip((span[1] + 0.3 * span.max()) / max(span[0] + 0.3 * span.max(), 1e-9), 0.45, 1.1))
     with plt.rc_context(STYLE):
         fig = _figure(WIDTH, (panel_w * aspect + 0.45) * nrows + 0.35)
-        panels = _Panels(fig, nrows, ncols)
+        panels = Panels(fig, nrows, ncols)
         for i, j in enumerate(jobs):
             ax = panels.add(i // ncols, i % ncols)
-            _few_ticks(ax, 6, 5, xsteps=(1, 2, 2.5, 5, 10))
+            few_ticks(ax, 6, 5, xsteps=(1, 2, 2.5, 5, 10))
             truth = _f(j.series["truth.pose"])[:, :2]
             truth = truth[np.isfinite(truth).all(axis=1)]
             ax.plot(truth[:, 0], truth[:, 1], "-", color="0.55", lw=3.0, alpha=0.5, zorder=1)
@@ -493,7 +274,7 @@ def draw_trajectory(jobs: list[JobData], ncols: int = 3):
         if any(j.log.smoothed is not None and len(j.log.smoothed) for j in jobs):
             handles.append(Line2D([], [], color="k", ls="--", lw=0.8, alpha=0.7, label="smoothed"))
         _top_legend(fig, handles)
-        _colorbar_beside(panels, cax, shrink=min(0.9, 0.45 * nrows), inner_x=True)
+        colorbar_beside(panels, cax, shrink=min(0.9, 0.45 * nrows), inner_x=True)
     return fig
 
 
@@ -539,7 +320,7 @@ def draw_errors(jobs: list[JobData], confidence: float = 0.95):
     names = ("x error (m)", "y error (m)", "yaw error (deg)", "NEES on (x, y, yaw)")
     with plt.rc_context(STYLE):
         fig = _figure(WIDTH, 1.2 * len(jobs) + 0.5)
-        panels = _Panels(fig, len(jobs), 4)
+        panels = Panels(fig, len(jobs), 4)
         for r, j in enumerate(jobs):
             s, col = j.series, COLORS[r % len(COLORS)]
             t = j.ts(s["online.t"])
@@ -563,7 +344,7 @@ def draw_errors(jobs: list[JobData], confidence: float = 0.95):
                 ax.set_title(f"{j.name}: {names[c]}" if c == 0 else names[c])
                 if r == len(jobs) - 1:
                     ax.set_xlabel("t (s)")
-        _same_x(fig)
+        same_x(fig)
         handles = [Line2D([], [], color="0.3", label="online error"),
                    Patch(color="0.3", alpha=0.2, lw=0, label="±3σ"),
                    Patch(color="tab:green", alpha=0.15, lw=0, label=f"NEES {confidence:.0%} χ²(3) band, 3 dashed")]
@@ -636,7 +417,7 @@ def draw_innovations(jobs: list[JobData], confidence: float = 0.95, pairs_per_ro
     any_rejected = False
     with plt.rc_context(STYLE):
         fig = _figure(WIDTH, 1.45 * nrows + 0.6)
-        panels = _Panels(fig, nrows, 2 * per, width_ratios=[1.6, 1.0] * per)
+        panels = Panels(fig, nrows, 2 * per, width_ratios=[1.6, 1.0] * per)
         for n, (r, j, p) in enumerate(items):
             row, c0 = n // per, 2 * (n % per)
             t = p["t"]
@@ -675,7 +456,7 @@ def draw_innovations(jobs: list[JobData], confidence: float = 0.95, pairs_per_ro
                 ax.set_title(f"NIS ({len(v)} updates)" if p["lines"] else f"{j.name} · {p['sensor']}: NIS")
                 if last:
                     ax.set_xlabel("t (s)")
-        _same_x(fig)
+        same_x(fig)
         handles = [Patch(color="0.3", alpha=0.12, lw=0, label="±2√S"),
                    Patch(color="tab:green", alpha=0.15, lw=0, label=f"NIS {confidence:.0%} χ²(dim) band")]
         if any_rejected:
@@ -739,7 +520,7 @@ def draw_bias(jobs: list[JobData], ncols: int = 3):
     nrows, ncols = _grid(len(bj), ncols)
     with plt.rc_context(STYLE):
         fig = _figure(WIDTH, 2.2 * nrows + 0.5)
-        panels = _Panels(fig, nrows, ncols)
+        panels = Panels(fig, nrows, ncols)
         smoothed_any = False
         for i, j in enumerate(bj):
             ax = panels.add(i // ncols, i % ncols)
@@ -770,7 +551,7 @@ def draw_bias(jobs: list[JobData], ncols: int = 3):
                 ax.set_ylabel("gyro z bias (mrad/s)")
             if i + ncols >= len(bj):
                 ax.set_xlabel("t (s)")
-        _same_x(fig)
+        same_x(fig)
         handles = [Line2D([], [], color="k", lw=1.6, alpha=0.7, label="truth"),
                    Line2D([], [], color="0.3", lw=1.1, label="online estimate"),
                    Patch(color="0.3", alpha=0.2, lw=0, label="±2σ")]
@@ -833,7 +614,7 @@ def draw_particle_cloud(jobs: list[JobData]):
     picks = sorted({int(np.argmin(np.abs(t - m))) for m in marks})
     with plt.rc_context(STYLE):
         fig = _figure(7.5, 4.6)
-        panels = _Panels(fig, 1, 1)
+        panels = Panels(fig, 1, 1)
         ax = panels.add(0, 0)
         s = j.series
         ax.plot(_f(s["truth.pose"])[:, 0], _f(s["truth.pose"])[:, 1], "k-", lw=1.5, alpha=0.4, label="truth")

@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from graphfuse.findings import NOMINAL, TRUTH_CASE, TRUTH_ESTIMATOR, navigation_anchor
-from graphfuse.report.figures import COLORS, _figure, _Panels, _png, _thin, _one_collection
+from graphfuse.report.figures import COLORS, _figure, _one_collection, _png, _thin
+from graphfuse.report.layout import Panels
 
 NS = 1_000_000_000
 
@@ -81,7 +82,7 @@ def fig_mission(runs: list[_Run], truth: _Run | None, cases: list[str], estimato
     w = 12.0 / ncols
     h = w * (hi[1] - lo[1]) / (hi[0] - lo[0]) + 0.5
     fig = _figure(12.0, h * nrows + 0.6)
-    panels = _Panels(fig, nrows, ncols)
+    panels = Panels(fig, nrows, ncols)
     th = np.linspace(0, 2 * np.pi, 100)
     colour = {e: COLORS[i % len(COLORS)] for i, e in enumerate(estimators)}
     for k, case in enumerate(cases):

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from graphfuse.report.figures import COLORS, _figure, _Panels, _png, _thin, _one_collection
+from graphfuse.report.figures import COLORS, _figure, _one_collection, _png, _thin
+from graphfuse.report.layout import Panels
 
 NS = 1_000_000_000
 
@@ -79,7 +80,7 @@ def fig_recorded_trajectories(jobs: list[_Job], target: list[float] | None, tole
     tolerance circle; the right panel zooms on the target."""
     n = 2 if target is not None else 1
     fig = _figure(6.2 * n, 5.0)
-    panels = _Panels(fig, 1, n)
+    panels = Panels(fig, 1, n)
     ref = next((j.reference_pose() for j in jobs if len(j.reference_pose())), np.zeros((0, 6)))
     for a in range(n):
         ax = panels.add(0, a)
@@ -127,7 +128,7 @@ def fig_recorded_innovations(jobs: list[_Job]) -> str | None:
     if not sensors:
         return None
     fig = _figure(6.0 * len(jobs), 2.4 * len(sensors) + 0.6)
-    panels = _Panels(fig, len(sensors), len(jobs))
+    panels = Panels(fig, len(sensors), len(jobs))
     first = None
     for c, j in enumerate(jobs):
         inn = j.log.innovations
