@@ -85,3 +85,39 @@ def test_isam2_restamps_and_moves_by_the_injected_offset(simulated):
     assert abs(to["data_shift_s"] - to["final_s"]) <= max(cfg["time_offset"]["restamp_step"], 2 * to["sigma_s"])
     said = [m for m in log.diagnostics.message if "re-stamp" in str(m)]
     assert len(said) == len(to["restamps"])
+
+
+def _replay(values, sigmas, dt=0.1):
+    """TimeOffset's record() fed an estimate series (as the smoother would after each keyframe)."""
+    from graphfuse.smoother.time_offset import TimeOffset
+    to = TimeOffset(registry.get("smoother+td").load_config(None), dt, "td")
+    said = []
+    for k, (v, s) in enumerate(zip(values, sigmas)):
+        to.value = float(v)
+        to.record(int(k * dt * 1e9), k * dt, float(s), lambda ts, level, src, msg: said.append((ts, level, msg)))
+    return to, said
+
+
+def test_time_offset_consistency_check_settles_an_honest_estimate_and_flags_a_wandering_one():
+    """A posterior mean given more data moves with variance sigma_then^2 - sigma_now^2: an estimator whose
+    estimates are such means settles and stays clean; one that wanders while claiming 1.5 ms is flagged on most
+    keyframes and says why; one that jumps after settling is flagged at the jump."""
+    from graphfuse.estimate_log import Level
+    rng = np.random.default_rng(3)
+    n, truth, sd = 600, 0.05, 0.02
+    z = truth + sd * rng.standard_normal(n)                     # one look at td per keyframe
+    k = np.arange(1, n + 1)
+    honest, sig = np.cumsum(z) / k, sd / np.sqrt(k)              # the running posterior mean and its sigma
+    to, said = _replay(honest, sig)
+    assert to.settled_at is not None and to.inconsistent == 0 and to.verdict() == ""
+    assert not [m for _, level, m in said if level == Level.WARN]
+    wander = 0.05 + np.cumsum(0.003 * rng.standard_normal(n))   # a random walk, 3 ms a keyframe; 1.5 ms claimed
+    to, said = _replay(wander, np.full(n, 0.0015))
+    assert to.inconsistent > n / 2 and to.verdict() != ""
+    jump = honest.copy()
+    jump[400:] += 0.03                                           # 30 ms at t = 40 s, long after it settled
+    to, said = _replay(jump, sig)
+    warns = [(ts, m) for ts, level, m in said if level == Level.WARN]
+    assert to.settled_at is not None and to.settled_at < 40.0
+    assert warns and 40.0 <= warns[0][0] < 40.2 and "after it settled" in warns[0][1]
+    assert "after it settled" in to.verdict()

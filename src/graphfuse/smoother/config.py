@@ -192,6 +192,12 @@ SCHEMA = {
                           "with another shift are measured again)"),
         "settle_sigma": F(0.005, min=1e-6, max=1.0, help="s: td's marginal sigma below which it counts as settled "
                                                           "(an OK diagnostic, once)"),
+        "consistency_window": F(5.0, min=0.1, max=3600.0, help="s: the estimate's move over this window is checked "
+                                "against what its own sigma allowed (sqrt(sigma_then^2 - sigma_now^2 + floor^2)); "
+                                "settled needs a window without a violation, a violation after it is a WARN"),
+        "consistency_floor": F(0.002, min=0.0, max=1.0, help="s: added to the allowed move (re-stamping and "
+                               "relinearization steps)"),
+        "consistency_z": F(4.0, min=0.5, max=100.0, help="a move beyond this many allowed sigmas violates the check"),
         "output_clock": S("odom", choices=("odom", "imu"), help="clock of the logged poses: odom shifts each "
                           "keyframe by td onto the odometry's clock; imu logs the states as estimated"),
     },

@@ -543,9 +543,12 @@ class RoverSmoother:
             meta["time_offset"] = to.meta(td_final, td_sigma)
             tdm = meta["time_offset"]
             sig = tdm["sigma_s"]
-            self.diagnose(self.keyframe_time(self.n_kf - 1), OK if abs(tdm["final_s"]) <= to.c["max"] else WARN,
+            trust = to.verdict() if self.backend.online else ""      # batch: no online estimate to judge
+            self.diagnose(self.keyframe_time(self.n_kf - 1),
+                          OK if abs(tdm["final_s"]) <= to.c["max"] and not trust else WARN,
                           self.name, f"time offset: IMU stamps {tdm['final_s'] * 1e3:+.1f} +- {sig * 1e3:.1f} ms "
-                          f"relative to the odometry (final estimate; prior sigma {to.c['prior_sigma'] * 1e3:g} ms)")
+                          f"relative to the odometry (final estimate; prior sigma {to.c['prior_sigma'] * 1e3:g} ms)"
+                          + (f"; {trust}" if trust else ""))
         if self.scan_source is not None and self.scan_source.stats["factors"] == 0:
             self.dlog.add(self.t0, WARN, self.scans.name, f"{self.scans.name} gave no scan factor: "
                           f"{self.scans.n_missing} keyframes had no scan within {self.scans.max_offset * 1e3:.0f} ms, "

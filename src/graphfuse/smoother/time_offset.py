@@ -42,6 +42,15 @@ reset: the last estimate, same sigma). iSAM2: td's relinearization threshold is 
 is re-stamped with every keyframe's time, so it never leaves the window; a factor already marginalised cannot be
 replaced. Batch (no online estimate): td0 stays 0, the first-order model carries the whole offset.
 
+Honesty of td's sigma (`consistency_*`). The estimates of a consistent estimator given ever more data form a
+martingale: the estimate moves from an earlier one with variance sigma_then^2 - sigma_now^2. Each keyframe the move
+over the last consistency_window seconds is checked against that (plus a floor for the re-stamping steps); td
+counts as settled (an OK diagnostic) when its sigma is below settle_sigma and a whole informed window passed, a
+violation after that is a WARN, and the final diagnostic says when the sigma is not to be trusted. Replayed on the
+10-seed straight_turn_straight study (its saved series, run at `15b3772`; z > 4): the estimate after the first turn is often off by 5-20 sigma (nominal
+seed 10: -41 +- 3.6 ms at t = 17 s, 0 after the second turn), so td settles at 16-31 s and 8 of the 20 runs are
+flagged for a move after an early settle; the final sigmas match the spread over seeds (2.7 ms against 3.0-3.1 ms).
+
 Output clock (`output_clock = "odom"`): the logged pose of keyframe k (stamped t_k) is the pose at IMU-clock
 t_k + td, X(k) Exp(td/dt xi_k), and its angular rate the gyro at t_k + td; the covariance is X(k)'s (the shift
 moves it by a second-order amount). "imu": X(k) as estimated, on the IMU's clock.
@@ -159,6 +168,12 @@ class TimeOffset:
         self.sigmas: list[float] = []
         self.settled_at: float | None = None
         self.bound_hits = 0
+        self.times: list[float] = []                 # the keyframe times of values / sigmas (consistency window)
+        self.window_start = 0                        # index of the newest time at least a window before the newest
+        self.inconsistent = 0                        # keyframes whose estimate moved more than its sigma allowed
+        self.inconsistent_after_settle = 0
+        self.max_z = 0.0
+        self.consistent_since: float | None = None
         self.factors = 0
         self.restamps: list[dict] = []
         self.remeasured = 0
@@ -258,6 +273,7 @@ class TimeOffset:
         if sigma is not None and np.isfinite(sigma):
             self.sigma = float(sigma)
         self.t_ns.append(int(t_ns))
+        self.times.append(float(ts))
         self.values.append(self.value)
         self.sigmas.append(self.sigma)
         c = self.c
@@ -267,10 +283,66 @@ class TimeOffset:
                 diagnose(ts, WARN, self.source, f"time offset estimate {self.value * 1e3:+.1f} ms is beyond "
                          f"time_offset.max {c['max'] * 1e3:.0f} ms at t={ts:.2f} s: the first-order model does not "
                          f"hold that far; check the IMU and odometry clocks ({self.bound_hits} keyframes so far)")
-        elif self.settled_at is None and self.sigma < c["settle_sigma"]:
+            return
+        z, d, allowed = self.consistency(ts)
+        if z > c["consistency_z"]:
+            self.inconsistent += 1
+            self.max_z = max(self.max_z, z)
+            self.consistent_since = None
+            if self.settled_at is not None and self.inconsistent_after_settle == 0:
+                diagnose(ts, WARN, self.source, f"time offset moved {d * 1e3:+.1f} ms in the "
+                         f"{c['consistency_window']:g} s to t={ts:.2f} s after it settled, where its sigma allowed "
+                         f"{allowed * 1e3:.1f} ms (z = {z:.1f}): its sigma is not honest on this run, or the offset "
+                         f"is not identifiable here (e.g. a skid-steer robot's wheel yaw rate)")
+            if self.settled_at is not None:
+                self.inconsistent_after_settle += 1
+            return
+        if self.consistent_since is None and self.window_informed():
+            self.consistent_since = ts
+        if (self.settled_at is None and self.sigma < c["settle_sigma"] and self.consistent_since is not None
+                and ts - self.consistent_since >= c["consistency_window"]):
             self.settled_at = ts
             diagnose(ts, OK, self.source, f"time offset settled at t={ts:.2f} s: IMU stamps "
-                     f"{self.value * 1e3:+.1f} +- {self.sigma * 1e3:.1f} ms relative to the odometry")
+                     f"{self.value * 1e3:+.1f} +- {self.sigma * 1e3:.1f} ms relative to the odometry (sigma below "
+                     f"{c['settle_sigma'] * 1e3:g} ms, and for {c['consistency_window']:g} s the estimate moved no "
+                     f"more than its sigma allowed)")
+
+    def window_informed(self) -> bool:
+        """The consistency window starts where td was already seen (sigma below 2 settle_sigma): before the first
+        turn the estimate cannot move, and a window of it says nothing."""
+        return bool(self.times) and self.sigmas[self.window_start] < 2.0 * self.c["settle_sigma"] \
+            and self.times[self.window_start] <= self.times[-1] - self.c["consistency_window"]
+
+    def consistency(self, ts: float) -> tuple[float, float, float]:
+        """z of the estimate's move over the last consistency_window seconds against what its own sigma allowed.
+        A posterior mean given more data moves from the earlier one with variance sigma_then^2 - sigma_now^2 (the
+        estimates of a consistent estimator form a martingale), plus consistency_floor^2 for the re-stamping and
+        linearization steps. Returns (z, move, allowed); z = 0 until the window is filled. Called once per recorded
+        keyframe (the window's start only moves forward)."""
+        c, t = self.c, self.times
+        while self.window_start + 1 < len(t) and t[self.window_start + 1] <= ts - c["consistency_window"]:
+            self.window_start += 1
+        j = self.window_start
+        if t[j] > ts - c["consistency_window"]:
+            return 0.0, 0.0, 0.0
+        d = self.value - self.values[j]
+        allowed = float(np.sqrt(max(self.sigmas[j] ** 2 - self.sigma ** 2, 0.0) + c["consistency_floor"] ** 2))
+        return abs(d) / allowed, d, allowed
+
+    def verdict(self) -> str:
+        """Empty when the estimate settled and stayed within its sigma; else why its sigma is not to be trusted."""
+        c = self.c
+        if self.settled_at is None:
+            if not self.inconsistent:
+                return (f"not settled: its sigma never fell below {c['settle_sigma'] * 1e3:g} ms for "
+                        f"{c['consistency_window']:g} s (too little motion to see it)")
+            return (f"not settled: on {self.inconsistent} keyframes it moved more than its own sigma allowed over "
+                    f"{c['consistency_window']:g} s (z up to {self.max_z:.1f}); the sigma is not honest and the offset "
+                    f"may not be identifiable on this run")
+        if self.inconsistent_after_settle:
+            return (f"after it settled it moved more than its sigma allowed on {self.inconsistent_after_settle} "
+                    f"keyframes (z up to {self.max_z:.1f}): read the sigma with care")
+        return ""
 
     def output(self, prev: gtsam.Pose3 | None, pose: gtsam.Pose3, td: float | None = None) -> gtsam.Pose3:
         """The logged pose: on the odometry's clock (output_clock = "odom") or as estimated."""
@@ -282,7 +354,9 @@ class TimeOffset:
         v = self.value if final is None else float(final)
         sg = self.sigma if final_sigma is None else float(final_sigma)
         return {"final_s": v, "sigma_s": sg, "prior_sigma_s": self.c["prior_sigma"],
-                "settled_at_s": self.settled_at, "bound_hits": self.bound_hits, "shifted_factors": self.factors,
+                "settled_at_s": self.settled_at, "bound_hits": self.bound_hits,
+                "inconsistent_keyframes": self.inconsistent, "inconsistent_after_settle": self.inconsistent_after_settle,
+                "max_consistency_z": self.max_z, "shifted_factors": self.factors,
                 "data_shift_s": self.td0, "restamps": self.restamps, "remeasured_factors": self.remeasured,
                 "output_clock": self.c["output_clock"],
                 "series": {"t_ns": self.t_ns, "offset_s": self.values, "sigma_s": self.sigmas}}
