@@ -47,10 +47,10 @@ martingale: the estimate moves from an earlier one with variance sigma_then^2 - 
 over the last consistency_window seconds is checked against that (plus a floor for the re-stamping steps); td counts
 as settled (an OK diagnostic) when its sigma is below settle_sigma and a whole informed window passed, a violation
 after that is a WARN, and the final diagnostic says when the sigma is not to be trusted. Replayed on the 10-seed
-straight_turn_straight study (its saved series, run at `15b3772`; z > 4): the estimate after the first turn is often
-off by 5-20 sigma (nominal seed 10: -41 +- 3.6 ms at t = 17 s, 0 after the second turn), so td settles at 16-31 s
-and 8 of the 20 runs are flagged for a move after an early settle; the final sigmas match the spread over seeds (2.7
-ms against 3.0-3.1 ms).
+straight_turn_straight study (its saved series, run at `15b3772`; z > 4): the estimate between the straight's start
+and the turn is often off by 5-20 sigma (nominal seed 10: -41 +- 3.6 ms at t = 17 s, 0 after the in-place turn), so
+td settles at 16-31 s and 8 of the 20 runs are flagged for a move after an early settle; the final sigmas match the
+spread over seeds (2.7 ms against 3.0-3.1 ms).
 
 Output clock (`output_clock = "odom"`): the logged pose of keyframe k (stamped t_k) is the pose at IMU-clock
 t_k + td, X(k) Exp(td/dt xi_k), and its angular rate the gyro at t_k + td; the covariance is X(k)'s (the shift
@@ -310,7 +310,7 @@ class TimeOffset:
 
     def window_informed(self) -> bool:
         """The consistency window starts where td was already seen (sigma below 2 settle_sigma): before the first
-        turn the estimate cannot move, and a window of it says nothing."""
+        motion the estimate cannot move, and a window of it says nothing."""
         return bool(self.times) and self.sigmas[self.window_start] < 2.0 * self.c["settle_sigma"] \
             and self.times[self.window_start] <= self.times[-1] - self.c["consistency_window"]
 
