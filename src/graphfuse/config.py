@@ -7,7 +7,6 @@ A schema is a dict of key -> Field (or a nested dict for a table, or [dict] for 
 from __future__ import annotations
 
 import copy
-
 import math
 import tomllib
 from dataclasses import dataclass

@@ -191,7 +191,8 @@ SCHEMA = {
                           "it moved by more than this and 2 sigma from the shift in use (iSAM2; the factors made "
                           "with another shift are measured again)"),
         "settle_sigma": F(0.005, min=1e-6, max=1.0, help="s: td's marginal sigma below which it counts as settled "
-                                                          "(an OK diagnostic, once)"),
+                                                          "(an OK diagnostic, once), after a whole consistency_window "
+                                                          "without a violation"),
         "consistency_window": F(5.0, min=0.1, max=3600.0, help="s: the estimate's move over this window is checked "
                                 "against what its own sigma allowed (sqrt(sigma_then^2 - sigma_now^2 + floor^2)); "
                                 "settled needs a window without a violation, a violation after it is a WARN"),
