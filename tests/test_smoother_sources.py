@@ -12,7 +12,7 @@ from gtsam.symbol_shorthand import X
 from graphfuse.io.rl_params import parse_rl_params
 from graphfuse.smoother import factors, health
 from graphfuse.smoother.config import load_smoother_config
-from graphfuse.smoother.inputs import ImuStream, WheelStream, measured_spread
+from graphfuse.smoother.inputs import ImuStream, WheelStream, imu_samples, measured_spread
 from graphfuse.smoother.selection import ImuSelection, WheelSelection, selection_from_rl
 from graphfuse.smoother.sources import Ground, ImuOrientation, ImuPreintegration, Standstill, Step, WheelOdometry
 
@@ -100,6 +100,20 @@ def test_imu_preintegration_predicts_rest_and_the_step_gate_rejects_an_impossibl
     assert s.imu_rejected and src.rejections == 1
     assert not any(isinstance(s.graph.at(i), gtsam.CombinedImuFactor) for i in range(s.graph.size()))
     assert any("failure test 'step'" in m for _, lvl, _, m in s.diagnostics if lvl == 2)
+
+
+def test_midpoint_integration_is_exact_on_a_ramp_where_the_forward_hold_lags_half_a_sample():
+    """A yaw rate ramping at 1 rad/s^2, sampled instantly at 100 Hz, integrated over keyframe steps that cut the
+    sample intervals: midpoint gives the true angle; forward is behind by the ramp over half a sample period."""
+    imu = imu_stream(rate=100.0, T=2.0)
+    imu.gyro[:, 2] = imu.t * 1.0
+    a, b = 0.333, 1.517
+    exact = 0.5 * (b * b - a * a)
+    for hold, lag in (("midpoint", 0.0), ("forward", 0.005)):
+        samples, covered = imu_samples(imu, a, b, 0.1, hold)
+        angle = sum(g[2] * h for g, _, h in samples)
+        assert covered == pytest.approx(b - a, abs=1e-12)
+        assert angle == pytest.approx(exact - lag * (b - a), abs=1e-9), hold
 
 
 def test_standstill_needs_both_still_wheels_and_a_quiet_imu():

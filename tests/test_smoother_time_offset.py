@@ -26,29 +26,30 @@ def _numerical(f, P, i, eps=1e-6):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_shifted_factor_jacobians_match_numerical(seed):
     rng = np.random.default_rng(seed)
-    P = [gtsam.Pose3.Expmap(rng.normal(size=6) * 0.5) for _ in range(3)]
-    z = gtsam.Pose3.Expmap(rng.normal(size=6) * 0.3)
+    P = [gtsam.Pose3.Expmap(rng.normal(size=6) * 0.5) for _ in range(2)]
+    z, g = gtsam.Pose3.Expmap(rng.normal(size=6) * 0.3), rng.normal(size=6) * 0.05
     td, dt = float(rng.uniform(-0.2, 0.2)), 0.1
-    r, *H = shifted_residual(*P, td, z, dt, jacobians=True)
-    assert np.allclose(r, shifted_residual(*P, td, z, dt))
-    for i in range(3):
-        assert np.abs(_numerical(lambda Q: shifted_residual(*Q, td, z, dt), P, i) - H[i]).max() < 1e-7
-    num_d = (shifted_residual(*P, td + 1e-6, z, dt) - shifted_residual(*P, td - 1e-6, z, dt)) / 2e-6
-    assert np.abs(num_d - H[3][:, 0]).max() < 1e-7
+    r, *H = shifted_residual(*P, td, z, g, dt, jacobians=True)
+    assert np.allclose(r, shifted_residual(*P, td, z, g, dt))
+    for i in range(2):
+        assert np.abs(_numerical(lambda Q: shifted_residual(*Q, td, z, g, dt), P, i) - H[i]).max() < 1e-7
+    num_d = (shifted_residual(*P, td + 1e-6, z, g, dt) - shifted_residual(*P, td - 1e-6, z, g, dt)) / 2e-6
+    assert np.abs(num_d - H[2][:, 0]).max() < 1e-7
     # td = 0: the plain between factor's residual
-    assert np.allclose(shifted_residual(*P, 0.0, z, dt), gtsam.Pose3.Logmap(z.between(P[1].between(P[2]))))
+    assert np.allclose(shifted_residual(*P, 0.0, z, g, dt), gtsam.Pose3.Logmap(z.between(P[0].between(P[1]))))
 
 
 def test_shifted_data_leave_the_remainder_to_the_model():
     """Wheel data shifted by td0: the factor models d = td - td0 only (td0 = td gives the plain residual)."""
     rng = np.random.default_rng(7)
-    P = [gtsam.Pose3.Expmap(rng.normal(size=6) * 0.5) for _ in range(3)]
-    z, dt = gtsam.Pose3.Expmap(rng.normal(size=6) * 0.3), 0.1
-    assert np.allclose(shifted_residual(*P, 0.13, z, dt, td0=0.1), shifted_residual(*P, 0.03, z, dt))
-    assert np.allclose(shifted_residual(*P, 0.1, z, dt, td0=0.1), gtsam.Pose3.Logmap(z.between(P[1].between(P[2]))))
-    _, *H = shifted_residual(*P, 0.13, z, dt, jacobians=True, td0=0.1)
-    num_d = (shifted_residual(*P, 0.13 + 1e-6, z, dt, td0=0.1) - shifted_residual(*P, 0.13 - 1e-6, z, dt, td0=0.1)) / 2e-6
-    assert np.abs(num_d - H[3][:, 0]).max() < 1e-7
+    P = [gtsam.Pose3.Expmap(rng.normal(size=6) * 0.5) for _ in range(2)]
+    z, g, dt = gtsam.Pose3.Expmap(rng.normal(size=6) * 0.3), rng.normal(size=6) * 0.05, 0.1
+    assert np.allclose(shifted_residual(*P, 0.13, z, g, dt, td0=0.1), shifted_residual(*P, 0.03, z, g, dt))
+    assert np.allclose(shifted_residual(*P, 0.1, z, g, dt, td0=0.1), gtsam.Pose3.Logmap(z.between(P[0].between(P[1]))))
+    _, *H = shifted_residual(*P, 0.13, z, g, dt, jacobians=True, td0=0.1)
+    num_d = (shifted_residual(*P, 0.13 + 1e-6, z, g, dt, td0=0.1)
+             - shifted_residual(*P, 0.13 - 1e-6, z, g, dt, td0=0.1)) / 2e-6
+    assert np.abs(num_d - H[2][:, 0]).max() < 1e-7
 
 
 def test_off_by_default(simulated):
@@ -85,6 +86,38 @@ def test_isam2_restamps_and_moves_by_the_injected_offset(simulated):
     assert abs(to["data_shift_s"] - to["final_s"]) <= max(cfg["time_offset"]["restamp_step"], 2 * to["sigma_s"])
     said = [m for m in log.diagnostics.message if "re-stamp" in str(m)]
     assert len(said) == len(to["restamps"])
+
+
+def test_nominal_estimate_stays_within_its_sigma_all_along(simulated):
+    """smoother+td on the nominal straight_turn_straight: the estimate never moves more than its own sigma allowed
+    (no keyframe fails the consistency check), it settles, and the steps at constant speed or a steady turn carry
+    no td (with the twist taken from the poses, even with those steps left out: 14 violations on this bag)."""
+    rec = simulated("straight_turn_straight")
+    to = registry.run_estimator("smoother+td", rec, registry.get("smoother+td").load_config(None)).meta["time_offset"]
+    assert to["inconsistent_keyframes"] == 0 and to["settled_at_s"] is not None, to
+    assert abs(to["final_s"]) < 3 * to["sigma_s"], to
+    assert 0 < to["shifted_factors"] < to["steady_twist_factors"], to
+
+
+def test_twist_change_is_what_the_imu_sees_beyond_its_noise():
+    """TimeOffset.regressor on one synthetic step: a level rover at constant speed has none; accelerating at
+    0.5 m/s^2 gives x its velocity change times dt; a yaw rate change shows in yaw unless the wheels' yaw is not
+    fused; below the IMU's noise nothing."""
+    from graphfuse.smoother.factors import LOOSE
+    from graphfuse.smoother.time_offset import TimeOffset
+    to = TimeOffset(registry.get("smoother+td").load_config(None), 0.1, "td", (0.002, 0.02))
+    dt, R0, v0 = 0.1, gtsam.Rot3.Yaw(0.7), np.array([0.5 * np.cos(0.7), 0.5 * np.sin(0.7), 0.0])
+    fused = gtsam.noiseModel.Gaussian.Covariance(np.diag([LOOSE ** 2] * 2 + [1e-4, 1e-6, 1e-6, LOOSE ** 2]))
+    no_yaw = gtsam.noiseModel.Gaussian.Covariance(np.diag([LOOSE ** 2] * 3 + [1e-6, 1e-6, LOOSE ** 2]))
+    up = np.array([0.0, 0.0, 9.81 * dt])            # the accelerometer's reaction to gravity over the step
+    assert to.regressor((0.0, gtsam.Rot3(), up, dt), R0, v0, fused) is None
+    g = to.regressor((0.0, gtsam.Rot3(), up + [0.05, 0.0, 0.0], dt), R0, v0, fused)
+    assert np.allclose(g, [0, 0, 0, 0.05 * dt, 0, 0])
+    g = to.regressor((0.3, gtsam.Rot3(), up, dt), R0, v0, fused)
+    assert np.allclose(g, [0, 0, 0.3 * dt, 0, 0, 0])
+    assert to.regressor((0.3, gtsam.Rot3(), up, dt), R0, v0, no_yaw) is None
+    assert to.regressor((0.01, gtsam.Rot3(), up + [0.005, 0.0, 0.0], dt), R0, v0, fused) is None
+    assert to.regressor(None, R0, v0, fused) is None
 
 
 def _replay(values, sigmas, dt=0.1):

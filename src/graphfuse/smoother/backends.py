@@ -41,8 +41,6 @@ def isam2_params(cfg: dict) -> gtsam.ISAM2Params:
     else:
         p.setRelinearizeThreshold(s["relinearize_threshold"])
     p.relinearizeSkip = s["relinearize_skip"]
-    if cfg.get("time_offset", {}).get("enabled"):
-        p.relinearizeSkip = min(s["relinearize_skip"], cfg["time_offset"]["relinearize_skip"])
     return p
 
 
@@ -153,6 +151,9 @@ class FixedLagBackend(Isam2Backend):
         return out
 
 
+RESTAMP_ROUNDS = 5     # batch solves again after re-stamping at most this many times
+
+
 class BatchBackend:
     """Offline reference: collect everything, solve once with Levenberg-Marquardt."""
     online, removes_factors, keeps_past = False, False, True
@@ -164,6 +165,7 @@ class BatchBackend:
         self.values = gtsam.Values()
         self.gtsam_s = 0.0
         self.update_s: list[float] = []
+        self.restamp = None      # solution -> [(factor index, factor)] to replace before solving again, or []
 
     def update(self, graph, values, stamps, remove=(), relinearize=False) -> list[int]:
         for i in remove:                # replaced by another factor (the time offset's re-measured wheel factors)
@@ -203,6 +205,13 @@ class BatchBackend:
         params.setMaxIterations(100)
         params.setLinearSolverType("MULTIFRONTAL_QR")   # Cholesky meets the same weak bias directions as iSAM2
         result = gtsam.LevenbergMarquardtOptimizer(self.graph, self.values, params).optimize()
+        for _ in range(RESTAMP_ROUNDS if self.restamp is not None else 0):
+            swaps = self.restamp(result)      # the time offset's wheel data shifted by the solution's estimate
+            if not swaps:
+                break
+            for i, factor in swaps:
+                self.graph.replace(i, factor)
+            result = gtsam.LevenbergMarquardtOptimizer(self.graph, result, params).optimize()
         # gtsam.Marginals factorizes with Cholesky, which refuses the weak bias directions on long runs:
         # eliminate the graph once at the batch solution in a QR iSAM2 and read the marginals from it.
         marg = gtsam.ISAM2(isam2_params(self.cfg))

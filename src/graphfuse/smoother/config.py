@@ -60,6 +60,10 @@ SCHEMA = {
         "initial_gyro_bias_sigma": F(0.02, min=1e-6, max=10.0),
         "initial_accel_bias_sigma": F(0.1, min=1e-6, max=100.0),
         "timeout": F(0.1, min=0.001, max=100.0, help="seconds without IMU samples before an interval counts as a dropout"),
+        "integration": S("midpoint", choices=("midpoint", "forward"),
+                         help="value of the IMU between two samples: midpoint (linear between them, at each "
+                              "piece's middle); forward (each sample held until the next: lags a ramp by half a "
+                              "sample period)"),
         "orientation": S("auto", choices=("auto", "none", "roll_pitch", "full"),
                          help="IMU orientation factors without a YAML; auto: roll, pitch, yaw when the messages "
                               "carry an orientation (REP-145 orientation_covariance[0] != -1)"),
@@ -182,14 +186,13 @@ SCHEMA = {
                                                "shifted by it: a clock that far off is a fault to fix"),
         "relinearize_threshold": F(0.002, min=1e-6, max=1.0, help="s: iSAM2 relinearizes td when it moved by more "
                                                                    "(every wheel factor holds td: keep it coarse)"),
-        "pose_relinearize_threshold": F(3e-4, min=1e-7, max=10.0, help="rad (and 10x in m): iSAM2 relinearizes "
-                                        "a pose that moved by more, while td is estimated (td's Jacobian is the "
-                                        "poses' twist: at the initial guess it biases td)"),
-        "relinearize_skip": I(5, min=1, max=1000, help="iSAM2 relinearization check every N updates while td is "
-                                                       "estimated (the smaller of this and solver.relinearize_skip)"),
         "restamp_step": F(0.01, min=1e-5, max=1.0, help="s: the wheel data are shifted again by the estimate when "
                           "it moved by more than this and 2 sigma from the shift in use (iSAM2; the factors made "
                           "with another shift are measured again)"),
+        "twist_change_p": F(1e-3, min=0.0, max=1.0, help="a moving step's wheel factor carries td only where the "
+                            "IMU sees its twist change (yaw rate, body velocity against the step before) beyond its "
+                            "noise at this chi-square tail probability; elsewhere the plain factor (a shifted one "
+                            "fits the estimated twist's noise: false information, a bias); 0: every moving step"),
         "settle_sigma": F(0.005, min=1e-6, max=1.0, help="s: td's marginal sigma below which it counts as settled "
                                                           "(an OK diagnostic, once), after a whole consistency_window "
                                                           "without a violation"),

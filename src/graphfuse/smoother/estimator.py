@@ -159,7 +159,8 @@ class RoverSmoother:
         self.time_offset = None
         if cfg["time_offset"]["enabled"]:
             if self.wheel_source is not None and self.imu is not None:
-                self.time_offset = self.wheel_source.td = TimeOffset(cfg, self.dt, self.name)
+                self.time_offset = self.wheel_source.td = TimeOffset(
+                    cfg, self.dt, self.name, (self.imu.gyro_density, self.imu.acc_density))
                 self.notes.append(f"IMU-to-odometry time offset estimated online (prior sigma "
                                   f"{cfg['time_offset']['prior_sigma'] * 1e3:g} ms; poses logged on the "
                                   f"{cfg['time_offset']['output_clock']} clock)")
@@ -256,6 +257,9 @@ class RoverSmoother:
         stamps = {X(k): t, V(k): t, B(k): t}
         if self.time_offset is not None:
             self.time_offset.segment(k, values, graph, stamps, t)
+            if not self.backend.online:     # batch: re-stamped between its solves (time_offset.py)
+                self.backend.restamp = lambda sol: self.time_offset.restamp_solution(
+                    sol, self.keyframe_time(self.n_kf - 1), self.diagnose)
         self.backend.update(graph, values, stamps)
         if self.scans is not None:
             self.scans.forget_before(k)

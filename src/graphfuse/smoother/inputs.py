@@ -318,10 +318,14 @@ def integrate_twist(w: WheelStream, a: float, b: float, timeout: float, yaw_rate
     return np.array([x, y, th]), P, covered
 
 
-def imu_samples(imu: ImuStream, a: float, b: float, timeout: float):
-    """IMU samples applied over (a, b] with a zero-order hold forward: [(gyro, acc, dt), ...] and the seconds
-    covered. A sample older than `timeout` before the next one does not bridge the gap. The last sample of a
-    complete stream holds for `timeout`; the newest of a stream still arriving (streaming) holds for nothing."""
+def imu_samples(imu: ImuStream, a: float, b: float, timeout: float, hold: str = "midpoint"):
+    """IMU samples applied over (a, b] piece by piece between sample stamps: [(gyro, acc, dt), ...] and the
+    seconds covered. hold "midpoint": each piece takes the value at its middle, linearly interpolated between the
+    samples around it (exact for a rate or acceleration that ramps, as VINS-Mono and OpenVINS integrate); "forward":
+    each sample holds until the next (zero-order hold; for instantaneous samples it lags a ramp by half a sample
+    period: +4.2 ms of IMU-to-wheel offset on the noise-free straight_turn_straight, smoother/time_offset.py). A
+    sample older than `timeout` before the next one does not bridge the gap. The last sample of a complete stream
+    holds for `timeout`; the newest of a stream still arriving (streaming) holds for nothing."""
     t = imu.t
     lo = max(np.searchsorted(t, a, side="right") - 1, 0)
     hi = np.searchsorted(t, b, side="left")
@@ -331,9 +335,15 @@ def imu_samples(imu: ImuStream, a: float, b: float, timeout: float):
         t_next = t[i + 1] if i + 1 < t.size else t[i] + timeout if imu.complete else math.inf
         if t_next - t[i] > timeout:
             continue
-        dt = min(t_next, b) - max(t[i], a)
+        start, end = max(t[i], a), min(t_next, b)
+        dt = end - start
         if dt > 1e-9:
-            out.append((imu.gyro[i], imu.acc[i], dt))
+            if hold == "midpoint" and i + 1 < t.size:
+                f = (0.5 * (start + end) - t[i]) / (t[i + 1] - t[i])
+                out.append((imu.gyro[i] + f * (imu.gyro[i + 1] - imu.gyro[i]),
+                            imu.acc[i] + f * (imu.acc[i + 1] - imu.acc[i]), dt))
+            else:
+                out.append((imu.gyro[i], imu.acc[i], dt))
             covered += dt
     return out, covered
 

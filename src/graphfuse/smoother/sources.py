@@ -85,7 +85,8 @@ class ImuPreintegration:
 
     def step(self, s: Step) -> None:
         out = self.topic in s.quarantined
-        samples, covered = imu_samples(self.imu, s.a, s.b, self.cfg["imu"]["timeout"]) if self.imu and not out \
+        samples, covered = imu_samples(self.imu, s.a, s.b, self.cfg["imu"]["timeout"],
+                                        self.cfg["imu"]["integration"]) if self.imu and not out \
             else ([], 0.0)
         ok = covered >= COVERED * s.dt
         if ok:

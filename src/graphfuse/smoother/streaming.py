@@ -387,7 +387,7 @@ class SmootherStream:
             j = int(np.searchsorted(imu.t, t_q, side="right")) - 1
             if j >= 0 and imu.t[j] > t_kf:
                 t_to = float(imu.t[j])
-                samples, _ = imu_samples(imu, t_kf, t_to, sm.cfg["imu"]["timeout"])
+                samples, _ = imu_samples(imu, t_kf, t_to, sm.cfg["imu"]["timeout"], sm.cfg["imu"]["integration"])
                 if samples:
                     pim = gtsam.PreintegratedCombinedMeasurements(sm.imu_source.params, bias)
                     for gyro, acc, h in samples:

@@ -9,48 +9,54 @@ factor was made (`TimeOffset.td0`, 0 at the start): that is the motion between t
 t_k + d, d = td - td0 the part of the offset the data shift has not removed. When the estimate has moved from td0
 by more than time_offset.restamp_step (and 2 sigma), td0 takes the estimate and every wheel factor made with
 another td0 is measured again over its shifted interval and replaced (as OpenVINS and VINS re-stamp a measurement
-with the current offset), so d stays within a few ms of 0 where the model below is exact to first order. Without
-re-stamping, the model had to carry all of a 100 ms offset (one keyframe interval) and td came out 4-8 % short:
-the twist of the interval before the keyframe stands for the motion after it.
+with the current offset), so d stays within a few ms of 0 where the model below is exact to first order.
 
-Model. The pose at t_k + d is extrapolated from X(k) with the twist of the keyframe's own interval, taken from
-the graph itself: P_k(d) = X(k) Exp(s xi_k), xi_k = Log(X(k-1)^-1 X(k)), s = d / dt (dt: the keyframe
-interval). The wheel factor on X(k-2), X(k-1), X(k), td then has the residual
+Model. Shifting both ends of the step by d changes its increment by d times the change of the body twist over the
+step, g / dt. The wheel factor on X(k-1), X(k), td has the residual
 
-    r = Log(z^-1 P_{k-1}^-1 P_k) = Log(z^-1 Exp(-s xi_{k-1}) (X(k-1)^-1 X(k)) Exp(s xi_k))
+    r = Log(z^-1 X(k-1)^-1 X(k) Exp(s g)),   s = d / dt
 
-in the components the plain wheel factor fuses (same noise model, same robust kernel). To first order it is the
-plain residual minus s (xi_k - xi_{k-1}): td is seen where the twist changes (turn onsets, accelerations), as in
-the checker's cross-correlation. The twist is the graph's (jointly estimated from the IMU and the wheels), not a
-gyro sample handed in as data: a noisy regressor taken as exact would bias td towards 0 (errors in variables).
-The first factor of a segment (no X(k-2)) is the plain between factor; so is a step at rest (td unobservable).
+in the components the plain wheel factor fuses (same noise model, same robust kernel), where g is the step's
+twist change as the IMU measures it: the mean yaw rate's change from the step before, and the body velocity's
+change over the step (the preintegration's dR, dV from the state at k-1). td is seen where the twist changes
+(turn onsets, accelerations), as in the checker's cross-correlation, and only there: a component whose change is
+within the IMU's noise (twist_change_p) is left out of g, and a step with none left, or at rest, keeps the plain
+factor (still re-stamped). g is data, so the residual is linear in td and the poses' Jacobians are the between
+factor's; a noisy g taken as exact shrinks d's estimate towards 0 (errors in variables), which re-stamping, whose
+fixed point is d = 0, leaves without effect.
 
-Linearization. td's Jacobian is the poses' twist change at their linearization points, so those points must be
-the current estimate, not the IMU prediction a new pose starts from: iSAM2 relinearizes a pose that moved by more
-than time_offset.pose_relinearize_threshold (fine), every time_offset.relinearize_skip updates, and in the update
-that carries re-measured factors. Measured on straight_turn_straight at +100 ms (seed 1 unless said): the solver's
-own 0.1 gives td 44-73 ms with a sigma of 0.6 ms, 3e-3 a sigma of 0.4-1 ms around estimates off by up to 14 ms;
-checking every 20 updates, 79 ms; every 1 or 5, the batch solution. Holding the poses older than a few seconds at
-their linearization point (noRelinKeys), and the fixed-lag smoother's marginal, both gave a sigma of 1 ms around
-estimates 10-25 ms off. The twists as data (the estimate's, a factor rebuilt 3 keyframes after it was made) moved
-td by 96.1 ms between the nominal and the +100 ms bag, where these factors move it by 99.8-100.1 ms. td needs the
-whole graph at the current estimate. That is the cost: each relinearization check re-eliminates the graph from the
-oldest moved pose, and each moved pose relinearizes its Python factors, so the update cost grows with the run.
+Why not the graph's own twist. The model before took the twist from the poses, P_k(d) = X(k) Exp(s
+Log(X(k-1)^-1 X(k))), on X(k-2), X(k-1), X(k), td. Measured (nominal bags, td = 0): on the straight at constant
+speed, where td is not seen, the shifted factors fit the estimated twist's noise and td drifted to -10 to -40 ms
+with a sigma shrinking to 4 ms (at t = 17 s before the in-place turn, all 10 seeds of straight_turn_straight
+negative, mean -19 ms); leaving such steps and components out still left a bias that grew with the accelerometer
+noise (on a straight with perfect wheels, batch, 8 seeds: -3, -10 and -23 ms against the noise-free run at half,
+once and twice the noise): a parameter multiplying estimated states is biased at the MAP (the Neyman-Scott
+problem). Its Jacobian also needed every pose relinearized at 3e-4 rad (5-40x the plain smoother's cost). With g as
+data: on loop, -0.4 to -3.6 ms over 5 nominal seeds with a sigma of 1.0 ms (iSAM2), where the old model with the
+same steps left out erred by -1.5 to -4.8 ms on 7 seeds' +100 ms bags; noise-free bags read -0.2 (loop) and -0.4 ms
+(straight_turn_straight). What is left (about -2 ms on loop) is g's own noise: the step's IMU noise is in g and in
+the graph's increment of the same step.
+
+IMU integration. The preintegration holds each IMU sample until the next (imu.integration = "forward") or takes
+the value between two samples (the default, "midpoint"): the forward hold lags a ramp in rate by half a sample
+period, which read as td = +4.2 ms on the noise-free straight_turn_straight and loop bags.
 
 Solvers. One key D = Symbol('d', 0), a 1-vector, with a prior N(0, prior_sigma) at the start (after a failure
-reset: the last estimate, same sigma). iSAM2: td's relinearization threshold is its own (seconds). Fixed-lag: D
-is re-stamped with every keyframe's time, so it never leaves the window; a factor already marginalised cannot be
-replaced. Batch (no online estimate): td0 stays 0, the first-order model carries the whole offset.
+reset: the last estimate, same sigma). iSAM2: td's relinearization threshold is its own (seconds), the rest the
+solver's. Fixed-lag: D is re-stamped with every keyframe's time, so it never leaves the window; a factor already
+marginalised cannot be replaced, so it does not re-stamp. Batch has no estimate while it collects: its wheel
+factors start plain, take their g from the first solution (its states at k-1), and are re-stamped between solves
+(RESTAMP_ROUNDS in backends.py).
 
 Honesty of td's sigma (`consistency_*`). The estimates of a consistent estimator given ever more data form a
 martingale: the estimate moves from an earlier one with variance sigma_then^2 - sigma_now^2. Each keyframe the move
 over the last consistency_window seconds is checked against that (plus a floor for the re-stamping steps); td counts
 as settled (an OK diagnostic) when its sigma is below settle_sigma and a whole informed window passed, a violation
-after that is a WARN, and the final diagnostic says when the sigma is not to be trusted. Replayed on the 10-seed
-straight_turn_straight study (its saved series, run at `15b3772`; z > 4): the estimate between the straight's start
-and the turn is often off by 5-20 sigma (nominal seed 10: -41 +- 3.6 ms at t = 17 s, 0 after the in-place turn), so
-td settles at 16-31 s and 8 of the 20 runs are flagged for a move after an early settle; the final sigmas match the
-spread over seeds (2.7 ms against 3.0-3.1 ms).
+after that is a WARN, and the final diagnostic says when the sigma is not to be trusted. With the old model the
+estimate before the in-place turn of straight_turn_straight was often 5-20 sigma off; with g as data, 10 nominal
+seeds there have no violation at all and settle at 18.1-18.3 s; the +100 ms bags have 0-3 before the first
+re-stamps bring d near 0 (the first-order model far from it), one of them 63 (seed 7).
 
 Output clock (`output_clock = "odom"`): the logged pose of keyframe k (stamped t_k) is the pose at IMU-clock
 t_k + td, X(k) Exp(td/dt xi_k), and its angular rate the gyro at t_k + td; the covariance is X(k)'s (the shift
@@ -62,9 +68,11 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import X
+from gtsam.symbol_shorthand import V, X
+from scipy.stats import chi2
 
 from graphfuse.estimate_log import OK, WARN
+from graphfuse.smoother.factors import LOOSE
 
 D = gtsam.Symbol("d", 0).key()
 
@@ -73,33 +81,23 @@ def _ad(T: gtsam.Pose3) -> np.ndarray:
     return np.asarray(T.AdjointMap())
 
 
-def shifted_residual(A: gtsam.Pose3, Bp: gtsam.Pose3, C: gtsam.Pose3, td: float, z: gtsam.Pose3, dt: float,
+def shifted_residual(Bp: gtsam.Pose3, C: gtsam.Pose3, td: float, z: gtsam.Pose3, g: np.ndarray, dt: float,
                      jacobians: bool = False, td0: float = 0.0):
-    """The residual above (6, Pose3 tangent order) for wheel data shifted by td0 (d = td - td0) and, with
-    `jacobians`, its derivatives with respect to right perturbations of A = X(k-2), Bp = X(k-1), C = X(k) (6x6
-    each) and to td (6x1)."""
+    """The residual above (6, Pose3 tangent order), r = Log(z^-1 X(k-1)^-1 X(k) Exp(s g)), s = (td - td0) / dt,
+    for the step's twist change g (6, per step) and, with `jacobians`, its derivatives with respect to right
+    perturbations of Bp = X(k-1), C = X(k) (6x6 each) and to td (6x1)."""
     s = (td - td0) / dt
-    D1, D2 = A.between(Bp), Bp.between(C)
-    xi1, xi2 = gtsam.Pose3.Logmap(D1), gtsam.Pose3.Logmap(D2)
-    E1, E2 = gtsam.Pose3.Expmap(-s * xi1), gtsam.Pose3.Expmap(s * xi2)
-    D2E2 = D2.compose(E2)
-    M = E1.compose(D2E2)
+    E = gtsam.Pose3.Expmap(s * g)
+    M = Bp.between(C).compose(E)
     err = z.between(M)
     r = np.asarray(gtsam.Pose3.Logmap(err))
     if not jacobians:
         return r
     Lr = np.asarray(gtsam.Pose3.LogmapDerivative(err))
-    G1 = _ad(D2E2.inverse()) @ np.asarray(gtsam.Pose3.ExpmapDerivative(-s * xi1))   # dM / d(-s xi1)
-    G2 = np.asarray(gtsam.Pose3.ExpmapDerivative(s * xi2))                           # dM / d(s xi2)
-    L1, L2 = np.asarray(gtsam.Pose3.LogmapDerivative(D1)), np.asarray(gtsam.Pose3.LogmapDerivative(D2))
-    dM_dD1 = -s * G1 @ L1
-    dM_dD2 = _ad(E2.inverse()) + s * G2 @ L2
-    dM_ds = -G1 @ xi1 + G2 @ xi2
-    HA = Lr @ (dM_dD1 @ -_ad(D1.inverse()))
-    HB = Lr @ (dM_dD1 - dM_dD2 @ _ad(D2.inverse()))
-    HC = Lr @ dM_dD2
-    Hd = (Lr @ dM_ds / dt).reshape(6, 1)
-    return r, HA, HB, HC, Hd
+    HB = -Lr @ _ad(M.inverse())
+    HC = Lr @ _ad(E.inverse())
+    Hd = (Lr @ np.asarray(gtsam.Pose3.ExpmapDerivative(s * g)) @ g / dt).reshape(6, 1)
+    return r, HB, HC, Hd
 
 
 def shifted_pose(prev: gtsam.Pose3, pose: gtsam.Pose3, td: float, dt: float) -> gtsam.Pose3:
@@ -107,18 +105,20 @@ def shifted_pose(prev: gtsam.Pose3, pose: gtsam.Pose3, td: float, dt: float) -> 
     return pose.compose(gtsam.Pose3.Expmap((td / dt) * gtsam.Pose3.Logmap(prev.between(pose))))
 
 
-def shifted_wheel_factor(k: int, z: gtsam.Pose3, noise, dt: float, td0: float = 0.0) -> gtsam.CustomFactor:
-    """The wheel factor of keyframe step X(k-1) -> X(k), its data shifted by td0, with the time offset (keys
-    X(k-2), X(k-1), X(k), D)."""
-    keys = [X(k - 2), X(k - 1), X(k), D]
+def shifted_wheel_factor(k: int, z: gtsam.Pose3, noise, g: np.ndarray, dt: float,
+                         td0: float = 0.0) -> gtsam.CustomFactor:
+    """The wheel factor of keyframe step X(k-1) -> X(k), its data shifted by td0 and its twist change g, with the
+    time offset (keys X(k-1), X(k), D)."""
+    keys = [X(k - 1), X(k), D]
+    g = np.asarray(g, float)
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, H) -> np.ndarray:
-        A, Bp, C = (values.atPose3(kk) for kk in keys[:3])
+        Bp, C = values.atPose3(keys[0]), values.atPose3(keys[1])
         td = float(values.atVector(D)[0])
         if H is None:
-            return shifted_residual(A, Bp, C, td, z, dt, td0=td0)
-        r, HA, HB, HC, Hd = shifted_residual(A, Bp, C, td, z, dt, jacobians=True, td0=td0)
-        H[0], H[1], H[2], H[3] = HA, HB, HC, Hd
+            return shifted_residual(Bp, C, td, z, g, dt, td0=td0)
+        r, HB, HC, Hd = shifted_residual(Bp, C, td, z, g, dt, jacobians=True, td0=td0)
+        H[0], H[1], H[2] = HB, HC, Hd
         return r
 
     return gtsam.CustomFactor(noise, keys, error)
@@ -128,9 +128,7 @@ def threshold_map(cfg: dict) -> gtsam.ISAM2ThresholdMap:
     """iSAM2 relinearization thresholds per key type: td's own (seconds), the solver's for x, v, b."""
     thr = cfg["solver"]["relinearize_threshold"]
     m = gtsam.ISAM2ThresholdMap()
-    pr = cfg["time_offset"]["pose_relinearize_threshold"]
-    m.insert(("x", np.array([pr] * 3 + [10.0 * pr] * 3)))     # rad, m: td's Jacobian is the poses' twist
-    for c, n in (("v", 3), ("b", 6)):
+    for c, n in (("x", 6), ("v", 3), ("b", 6)):
         m.insert((c, np.full(n, thr)))
     m.insert(("d", np.array([cfg["time_offset"]["relinearize_threshold"]])))
     return m
@@ -148,6 +146,8 @@ class WheelRecord:
     td0: float
     z: gtsam.Pose3
     noise: object
+    g: np.ndarray | None = None      # the step's twist change where td is seen (6, per step); None: plain factor
+    imu: tuple | None = None         # (yaw rate change, Rot3 dR, dV, dt) of the step's preintegration, or None
 
 
 class TimeOffset:
@@ -155,11 +155,13 @@ class TimeOffset:
     the output clock), the data shift td0 and the factors measured again when it moves, the estimate and sigma
     per keyframe, and the settle / bound diagnostics."""
 
-    def __init__(self, cfg: dict, dt: float, source: str):
+    def __init__(self, cfg: dict, dt: float, source: str, imu_density: tuple[float, float] = (0.0, 0.0)):
         self.c, self.dt, self.source = cfg["time_offset"], dt, source
+        self.gyro_density, self.acc_density = imu_density      # of the preintegration (for the twist-change test)
+        self.gravity = np.array([0.0, 0.0, -cfg["imu"]["gravity"]])
+        self.imu_prev: tuple | None = None                       # (k, mean yaw rate) of the last step
         self.value, self.sigma = 0.0, self.c["prior_sigma"]
         self.td0 = 0.0
-        self.k0 = 0
         self.poses: dict[int, gtsam.Pose3] = {}
         self.pending: list[tuple] = []               # factors of the coming update: (position, WheelRecord)
         self.live: dict[int, WheelRecord] = {}       # factor index -> its record
@@ -175,7 +177,7 @@ class TimeOffset:
         self.inconsistent_after_settle = 0
         self.max_z = 0.0
         self.consistent_since: float | None = None
-        self.factors = 0
+        self.regressed = False
         self.restamps: list[dict] = []
         self.remeasured = 0
         self.was_moving = False
@@ -183,8 +185,9 @@ class TimeOffset:
     # -- graph ------------------------------------------------------------------------------------------
     def segment(self, k: int, values: gtsam.Values, graph: gtsam.NonlinearFactorGraph, stamps: dict, t: float):
         """A new segment at keyframe k (start or reset): D with its prior, around the last estimate."""
-        self.k0 = k
         self.poses, self.pending, self.live = {}, [], {}
+        self.imu_prev = None
+        self.regressed = False          # batch: the factors' twist changes taken from a solution
         self.refresh_graph, self.refresh_remove, self.refresh_meta = gtsam.NonlinearFactorGraph(), [], []
         values.insert(D, np.array([self.value]))
         graph.add(gtsam.PriorFactorVector(D, np.array([self.value]),
@@ -195,31 +198,69 @@ class TimeOffset:
         """td0: the wheel data of a new factor are integrated over the keyframe interval minus this."""
         return self.td0
 
-    def usable(self, k: int) -> bool:
-        return k - 2 >= self.k0 and (k - 2) in self.poses
-
     def _factor(self, r: WheelRecord):
-        return shifted_wheel_factor(r.k, r.z, r.noise, self.dt, r.td0)
+        if r.g is None:
+            return gtsam.BetweenFactorPose3(X(r.k - 1), X(r.k), r.z, r.noise)
+        return shifted_wheel_factor(r.k, r.z, r.noise, r.g, self.dt, r.td0)
+
+    def imu_step(self, s) -> tuple | None:
+        """The step's preintegration as the twist change needs it: (mean yaw rate's change from the step before,
+        rad/s; dR; dV; dt). None without the IMU on both steps. Called on every step (it keeps the last)."""
+        prev, self.imu_prev = self.imu_prev, None
+        if s.pim is None or s.imu_rejected or s.dt <= 0:
+            return None
+        dR = s.pim.deltaRij()
+        rate = float(np.asarray(gtsam.Rot3.Logmap(dR))[2]) / s.dt
+        self.imu_prev = (s.k, rate)
+        if prev is None or prev[0] != s.k - 1:
+            return None
+        return rate - prev[1], dR, np.asarray(s.pim.deltaVij()), s.dt
+
+    def regressor(self, imu: tuple | None, R0: gtsam.Rot3, v0: np.ndarray, noise) -> np.ndarray | None:
+        """The step's twist change g (6, Pose3 tangent order, per step) as the IMU sees it, from the state at k-1
+        (R0, v0 in the world): the mean yaw rate's change from the step before, and the body velocity's change
+        over the step, dR^T (u0 + R0^T g dt + dV) - u0 (u0 = R0^T v0). Only the components the wheel factor fuses
+        (yaw, x, y) and, with twist_change_p > 0, only those whose change is beyond the IMU's noise (chi-square
+        1 dof at that tail probability). None where td is not seen: no IMU view of the step, or no change."""
+        if imu is None:
+            return None
+        d_rate, dR, dV, dt = imu
+        u0 = np.asarray(R0.unrotate(np.asarray(v0, float)))
+        du = np.asarray(dR.unrotate(u0 + np.asarray(R0.unrotate(self.gravity * dt)) + dV)) - u0
+        x = np.array([d_rate, du[0] / dt, du[1] / dt])                    # rad/s, m/s^2
+        sigma = np.array([self.gyro_density * np.sqrt(2.0 / dt), *[self.acc_density / np.sqrt(dt)] * 2])
+        model = noise.noise() if isinstance(noise, gtsam.noiseModel.Robust) else noise
+        keep = np.diag(np.asarray(model.covariance()))[2:5] < 0.25 * LOOSE ** 2     # fused: yaw, x, y
+        p = self.c["twist_change_p"]
+        if p > 0:
+            keep &= np.square(x / sigma) > chi2.ppf(1.0 - p, 1)
+        if not keep.any():
+            return None
+        g = np.zeros(6)
+        g[2:5] = np.where(keep, np.array([d_rate, du[0], du[1]]) * dt, 0.0)     # rad, m per step
+        return g
 
     def wrap(self, s, plain: gtsam.BetweenFactorPose3, measure=None):
         """The wheel factor of step s with td when X(k-2) is in the segment, else the plain one (the caller adds
         it to s.graph next). `measure(td0)` rebuilds the step's plain factor from the data shifted by td0."""
         k = s.k
-        if not self.usable(k):
-            return plain
+        imu = self.imu_step(s)
         z = plain.measured()
         moving = (np.linalg.norm(np.asarray(z.translation())) > MIN_MOTION_M or abs(z.rotation().yaw()) > MIN_MOTION_RAD)
         moving, self.was_moving = moving or self.was_moving, moving     # a start from rest is evidence
         if not moving:          # at rest td is unobservable: a shifted factor would only fit the twist's noise
             return plain
-        self.factors += 1
-        r = WheelRecord(k, measure, self.td0, z, plain.noiseModel())
+        # Where the twist does not change (a straight at constant speed, a steady turn) td is not seen either: the
+        # plain factor, still measured again when the data shift moves. Batch has no estimate to take the body
+        # velocity from yet: its factors get their twist change from its first solution (restamp_solution).
+        g = self.regressor(imu, s.nav_prev.pose().rotation(), s.nav_prev.velocity(), plain.noiseModel()) \
+            if s.online else None
+        r = WheelRecord(k, measure, self.td0, z, plain.noiseModel(), g, imu)
         self.pending.append((s.graph.size(), r))
         return self._factor(r)
 
     def probe(self, k: int, values: gtsam.Values) -> None:
         """Complete a probe (X(k-1), X(k) inserted) for the shifted factor's residual at insertion."""
-        values.insert(X(k - 2), self.poses[k - 2])
         values.insert(D, np.array([self.value]))
 
     def _replace(self, idx: int, r: WheelRecord) -> None:
@@ -247,6 +288,26 @@ class TimeOffset:
                 self.live[new_indices[pos]] = r
         self.pending = []
 
+    def remeasure(self, td0: float) -> list[tuple[int, WheelRecord]]:
+        """Every live wheel factor made with another shift than td0, measured again with it (its record updated);
+        a factor whose shifted interval leaves the data stays as it is."""
+        out = []
+        for idx, r in list(self.live.items()):
+            if abs(r.td0 - td0) <= self.c["restamp_step"]:
+                continue
+            plain = r.measure(td0) if r.measure is not None else None
+            if plain is None:
+                continue
+            r.z, r.noise, r.td0 = plain.measured(), plain.noiseModel(), td0
+            out.append((idx, r))
+        return out
+
+    def _restamped(self, ts: float, moved: float, n: int, diagnose) -> None:
+        self.remeasured += n
+        self.restamps.append({"t_s": float(ts), "td0_s": self.td0, "factors": n})
+        diagnose(ts, OK, self.source, f"time offset re-stamp at t={ts:.2f} s: wheel data shifted by "
+                 f"{self.td0 * 1e3:+.1f} ms (estimate moved {moved * 1e3:+.1f} ms), {n} wheel factors measured again")
+
     def restamp(self, ts: float, diagnose, can_replace: bool) -> None:
         """td0 takes the estimate when it moved by more than restamp_step and 2 sigma; the factors made with
         another td0 are measured again and replaced in the next update (a solver that can replace factors)."""
@@ -255,20 +316,33 @@ class TimeOffset:
         if abs(moved) <= max(c["restamp_step"], 2.0 * self.sigma) or abs(self.value) > c["max"] or not can_replace:
             return
         self.td0 = self.value
-        n = 0
-        for idx, r in list(self.live.items()):
-            if abs(r.td0 - self.td0) <= c["restamp_step"]:
-                continue
-            plain = r.measure(self.td0) if r.measure is not None else None
-            if plain is None:           # the shifted interval leaves the data: keep the factor as it is
-                continue
-            r.z, r.noise, r.td0 = plain.measured(), plain.noiseModel(), self.td0
+        swaps = self.remeasure(self.td0)
+        for idx, r in swaps:
             self._replace(idx, r)
-            n += 1
-        self.remeasured += n
-        self.restamps.append({"t_s": float(ts), "td0_s": self.td0, "factors": n})
-        diagnose(ts, OK, self.source, f"time offset re-stamp at t={ts:.2f} s: wheel data shifted by "
-                 f"{self.td0 * 1e3:+.1f} ms (estimate moved {moved * 1e3:+.1f} ms), {n} wheel factors measured again")
+        self._restamped(ts, moved, len(swaps), diagnose)
+
+    def restamp_solution(self, solution: gtsam.Values, ts: float, diagnose) -> list[tuple[int, object]]:
+        """Batch, after a solve: each factor's twist change taken from the solution's states (the first time),
+        and td0 the solution's estimate when it moved by more than restamp_step (the factors made with another
+        shift measured again). The factors to put in place of the old ones (the backend solves again); [] when
+        nothing changed."""
+        td = float(solution.atVector(D)[0])
+        changed: dict[int, WheelRecord] = {}
+        if not self.regressed:
+            self.regressed = True
+            for idx, r in self.live.items():
+                g = self.regressor(r.imu, solution.atPose3(X(r.k - 1)).rotation(), solution.atVector(V(r.k - 1)),
+                                   r.noise)
+                if g is not None:
+                    r.g = g
+                    changed[idx] = r
+        moved = td - self.td0
+        if abs(moved) > self.c["restamp_step"] and abs(td) <= self.c["max"]:
+            self.td0 = self.value = td
+            swaps = self.remeasure(td)
+            changed.update(swaps)
+            self._restamped(ts, moved, len(swaps), diagnose)
+        return [(idx, self._factor(r)) for idx, r in changed.items()]
 
     def record(self, t_ns: int, ts: float, sigma: float | None, diagnose) -> None:
         if sigma is not None and np.isfinite(sigma):
@@ -357,7 +431,9 @@ class TimeOffset:
         return {"final_s": v, "sigma_s": sg, "prior_sigma_s": self.c["prior_sigma"],
                 "settled_at_s": self.settled_at, "bound_hits": self.bound_hits,
                 "inconsistent_keyframes": self.inconsistent, "inconsistent_after_settle": self.inconsistent_after_settle,
-                "max_consistency_z": self.max_z, "shifted_factors": self.factors,
+                "max_consistency_z": self.max_z,
+                "shifted_factors": sum(r.g is not None for r in self.live.values()),
+                "steady_twist_factors": sum(r.g is None for r in self.live.values()),
                 "data_shift_s": self.td0, "restamps": self.restamps, "remeasured_factors": self.remeasured,
                 "output_clock": self.c["output_clock"],
                 "series": {"t_ns": self.t_ns, "offset_s": self.values, "sigma_s": self.sigmas}}
