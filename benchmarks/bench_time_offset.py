@@ -1,16 +1,20 @@
 """Online IMU-wheel time offset (smoother time_offset.enabled) over seeds: offset error and ATE ratio to nominal.
 
     python benchmarks/bench_time_offset.py [--seeds 10] [--scenarios straight_turn_straight loop]
-        [--estimator smoother] [--offset 0.1] [--faulted-only]
+        [--estimator smoother] [--offset 0.1] [--faulted-only] [--noise-free] [--set KEY=VALUE ...]
 
 Per scenario and seed: the nominal bag without the state (reference ATE), the nominal bag with it (estimate and
 sigma, ATE), the faulted bag (--time-offset imu=+offset) without and with it. Prints one row per run and the
 per-scenario mean / max |offset error| and ATE ratios. `--faulted-only` skips the nominal bag with the state (the
-costly run on loop; its estimate and ratio then read nan). Not part of the test run.
+costly run on loop; its estimate and ratio then read nan). `--noise-free` simulates without wheel or IMU noise
+(the encoder ticks remain) and tells the estimator the scenario's noise densities, so what td reads is the model's
+own bias (e.g. `--noise-free --seeds 1 --set imu.integration=forward`). `--set` passes estimator options (values
+as JSON, else strings). Not part of the test run.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -44,18 +48,36 @@ def main(argv=None) -> int:
     ap.add_argument("--estimator", default="smoother")
     ap.add_argument("--offset", type=float, default=0.1)
     ap.add_argument("--faulted-only", action="store_true", help="no run of the nominal bag with the state")
+    ap.add_argument("--noise-free", action="store_true", help="no wheel or IMU noise in the simulated bags")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="an estimator option")
     a = ap.parse_args(argv)
-    on = {"time_offset.enabled": True}
+    options = {}
+    for kv in a.set:
+        key, _, value = kv.partition("=")
+        try:
+            options[key] = json.loads(value)
+        except json.JSONDecodeError:
+            options[key] = value
     for scen in a.scenarios:
-        sc = load_scenario(ROOT / "scenarios" / f"{scen}.toml")
+        path = ROOT / "scenarios" / f"{scen}.toml"
+        sc = load_scenario(path)
+        opts = dict(options)
+        if a.noise_free:        # the messages then claim no noise: tell the estimator the scenario's densities
+            imu = sc["sensors"]["imu"]
+            opts = {"imu.gyro_noise_density": imu["gyro_noise_density"],
+                    "imu.accel_noise_density": imu["accel_noise_density"],
+                    "wheel.min_twist_sigmas": [0.005, 0.005, 0.01], **options}
+            sc = load_scenario(path, {"sensors": {"wheel": {"distance_noise": 0.0},
+                                                  "imu": {"gyro_noise_density": 0.0, "accel_noise_density": 0.0}}})
+        on = {"time_offset.enabled": True, **opts}
         errs, r_fault, r_nom, r_plain, z_nom, cost = [], [], [], [], [], []
         for seed in range(a.first_seed, a.first_seed + a.seeds):
             rec = simulate(sc, seed=seed)
             truth = truth_from_recording(rec)
             bad = apply_faults(rec.copy(), [f"time-offset imu={a.offset:+.3f}"])
-            nom, t_nom = run(a.estimator, rec)
+            nom, t_nom = run(a.estimator, rec, **opts)
             nom_on, t_on = (None, float("nan")) if a.faulted_only else run(a.estimator, rec, **on)
-            bad_off, _ = run(a.estimator, bad)
+            bad_off, _ = run(a.estimator, bad, **opts)
             bad_on, t_bad = run(a.estimator, bad, **on)
             a0, a2, a3 = ate(nom, truth), ate(bad_off, truth), ate(bad_on, truth)
             a1 = ate(nom_on, truth) if nom_on is not None else float("nan")

@@ -160,7 +160,7 @@ def _deviation_from_peer(states, peer) -> float:
 def test_peer_yaml_on_test2_ends_within_the_peer_tolerance(test2_bag, shared_data, name):
     """The same measurements the EKF takes from robot_localization's own YAML (IMU roll/pitch/yaw, gyro,
     accelerometer; wheel vx vy vz vyaw): the last position is within the peer's 4-sigma tolerance of its target,
-    and the whole trajectory stays near the real robot_localization's (measured: 0.06 m online, 0.09 m smoothed
+    and the whole trajectory stays near the real robot_localization's (measured: 0.075 m online, 0.100 m smoothed
     for iSAM2; the EKF's is 0.014 m)."""
     from graphfuse.io.tum import read_tum
     rl = shared_data / "robot_localization"

@@ -323,7 +323,7 @@ def imu_samples(imu: ImuStream, a: float, b: float, timeout: float, hold: str = 
     seconds covered. hold "midpoint": each piece takes the value at its middle, linearly interpolated between the
     samples around it (exact for a rate or acceleration that ramps, as VINS-Mono and OpenVINS integrate); "forward":
     each sample holds until the next (zero-order hold; for instantaneous samples it lags a ramp by half a sample
-    period: +4.2 ms of IMU-to-wheel offset on the noise-free straight_turn_straight, smoother/time_offset.py). A
+    period: +4.1 ms of IMU-to-wheel offset on the noise-free straight_turn_straight, smoother/time_offset.py). A
     sample older than `timeout` before the next one does not bridge the gap. The last sample of a complete stream
     holds for `timeout`; the newest of a stream still arriving (streaming) holds for nothing."""
     t = imu.t

@@ -34,13 +34,13 @@ noise (on a straight with perfect wheels, batch, 8 seeds: -3, -10 and -23 ms aga
 once and twice the noise): a parameter multiplying estimated states is biased at the MAP (the Neyman-Scott
 problem). Its Jacobian also needed every pose relinearized at 3e-4 rad (5-40x the plain smoother's cost). With g as
 data: on loop, -0.4 to -3.6 ms over 5 nominal seeds with a sigma of 1.0 ms (iSAM2), where the old model with the
-same steps left out erred by -1.5 to -4.8 ms on 7 seeds' +100 ms bags; noise-free bags read -0.2 (loop) and -0.4 ms
-(straight_turn_straight). What is left (about -2 ms on loop) is g's own noise: the step's IMU noise is in g and in
+same steps left out erred by -1.5 to -4.8 ms on 7 seeds' +100 ms bags; noise-free bags read -0.3 (loop) and -0.6 ms
+(straight_turn_straight; `benchmarks/bench_time_offset.py --noise-free --seeds 1`). What is left (about -2 ms on loop) is g's own noise: the step's IMU noise is in g and in
 the graph's increment of the same step.
 
 IMU integration. The preintegration holds each IMU sample until the next (imu.integration = "forward") or takes
 the value between two samples (the default, "midpoint"): the forward hold lags a ramp in rate by half a sample
-period, which read as td = +4.2 ms on the noise-free straight_turn_straight and loop bags.
+period, which read as td = +4.1 ms on the noise-free straight_turn_straight bag and +4.6 ms on loop.
 
 Solvers. One key D = Symbol('d', 0), a 1-vector, with a prior N(0, prior_sigma) at the start (after a failure
 reset: the last estimate, same sigma). iSAM2: td's relinearization threshold is its own (seconds), the rest the
@@ -54,9 +54,10 @@ martingale: the estimate moves from an earlier one with variance sigma_then^2 - 
 over the last consistency_window seconds is checked against that (plus a floor for the re-stamping steps); td counts
 as settled (an OK diagnostic) when its sigma is below settle_sigma and a whole informed window passed, a violation
 after that is a WARN, and the final diagnostic says when the sigma is not to be trusted. With the old model the
-estimate before the in-place turn of straight_turn_straight was often 5-20 sigma off; with g as data, 10 nominal
-seeds there have no violation at all and settle at 18.1-18.3 s; the +100 ms bags have 0-3 before the first
-re-stamps bring d near 0 (the first-order model far from it), one of them 63 (seed 7).
+estimate before the in-place turn of straight_turn_straight was often 5-20 sigma off; with g as data (the time_offset
+study at `3a98c98`, 10 seeds of straight_turn_straight and loop), no nominal run has a violation and td settles at
+16.1-18.3 s; the +100 ms bags have 0-63 before the re-stamps bring d near 0 (the first-order model far from it),
+and 2 of 20 have one keyframe each after settling.
 
 Output clock (`output_clock = "odom"`): the logged pose of keyframe k (stamped t_k) is the pose at IMU-clock
 t_k + td, X(k) Exp(td/dt xi_k), and its angular rate the gyro at t_k + td; the covariance is X(k)'s (the shift
