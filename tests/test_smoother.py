@@ -211,6 +211,23 @@ def test_impossible_gyro_burst_ends_finite_with_a_failure_diagnostic(sts):
     assert np.linalg.norm(ungated.states.pose[-1, :2] - nominal) < 2.0
 
 
+def test_impossible_gyro_burst_is_kept_out_of_the_batch_and_out_of_the_time_offset(sts):
+    """The same 30 rad/s burst: the batch smoother's step gate keeps it out too (on the rotation: batch predicts
+    from dead reckoning; it ended 34.6 m off without a word before), and smoother+td takes no time offset from
+    that interval (its twist change made td +80.0 +- 0.1 ms on the +100 ms bag before)."""
+    bad = _gyro_burst(sts, 30.0)
+    clean = run("smoother-batch", sts)
+    assert not [m for lvl, m in zip(clean.diagnostics.level, clean.diagnostics.message) if lvl == 2]
+    batch = run("smoother-batch", bad)
+    errs = [m for lvl, m in zip(batch.diagnostics.level, batch.diagnostics.message) if lvl == 2]
+    assert any("failure test 'step'" in m for m in errs), errs
+    assert np.linalg.norm(batch.states.pose[-1, :2] - clean.states.pose[-1, :2]) < 0.5
+    late = apply_faults(bad, ["time-offset imu=+0.100"])
+    for name in ("smoother+td", "smoother-batch"):
+        to = run(name, late, **({"time_offset.enabled": True} if name == "smoother-batch" else {})).meta["time_offset"]
+        assert abs(to["final_s"] - 0.1) < 4 * to["sigma_s"] and to["sigma_s"] > 1e-3, (name, to)
+
+
 def test_wrong_imu_mount_is_reset_not_silent(sts):
     """An IMU mount rotated 90 degrees about x that the static TF does not say: gravity appears horizontal. The
     accelerometer-bias or speed test trips (ERROR, reset counted); nothing non-finite is logged."""

@@ -146,6 +146,9 @@ class WheelOdometry:
         self.td = None          # the time offset state (time_offset.py), when estimated: the estimator sets it
 
     def _innovation(self, s: Step, wf, cov6, imu: ImuPreintegration | None) -> None:
+        """The wheel factor's residual at the IMU prediction (an innovation, online) and the step gate on it. Batch
+        runs the gate on the rotation alone: the prediction's rotation over one step is the gyro's whatever the
+        estimate it starts from, and an impossible interval must not reach its graph either."""
         if s.pred is None:
             return
         probe = gtsam.Values()
@@ -174,11 +177,15 @@ class WheelOdometry:
             # honest IMU data. Only a step that is also physically impossible is kept out of the graph.
             yaw_off = abs(e[names.index("yaw")]) if "yaw" in names else 0.0
             xy_off = float(np.hypot(*[e[names.index(n)] if n in names else 0.0 for n in ("x", "y")]))
+            if not s.online:        # batch predicts from dead reckoning: its velocity, so the translation, drifts
+                xy_off = 0.0
             if nis > gate and (yaw_off > f["step_max_yaw_rate"] * s.dt or xy_off > f["step_max_speed"] * s.dt):
                 imu.reject(s, nis, gate, yaw_off, xy_off)
-                s.innovations.append((self.topic, names, e, S, False))
+                if s.online:
+                    s.innovations.append((self.topic, names, e, S, False))
                 return
-        s.innovations.append((self.topic, names, e, S, True))
+        if s.online:
+            s.innovations.append((self.topic, names, e, S, True))
 
     def step(self, s: Step, imu: ImuPreintegration | None = None) -> None:
         timeout = self.cfg["wheel"]["timeout"]
@@ -197,8 +204,9 @@ class WheelOdometry:
                 wf = self.td.wrap(s, wf, lambda td0, k=s.k, a=s.a, b=s.b:
                                   self._twist_factor(k, a - td0, b - td0, yaw_rate)[0])
             s.graph.add(wf)
-            if s.online:                                   # batch has no insertion-time estimate
-                self._innovation(s, wf, s.wheel[2], imu)
+            self._innovation(s, wf, s.wheel[2], imu)        # batch: the step gate only (no insertion estimate)
+            if self.td is not None and s.imu_rejected:       # the gate's impossible IMU interval: no td from it
+                self.td.imu_rejected(s)
             if s.pred is None:
                 s.pose_guess = s.nav_prev.pose().compose(measured)
         if self.sel.pose and not out:

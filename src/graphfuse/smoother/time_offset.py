@@ -160,6 +160,8 @@ class TimeOffset:
         self.c, self.dt, self.source = cfg["time_offset"], dt, source
         self.gyro_density, self.acc_density = imu_density      # of the preintegration (for the twist-change test)
         self.gravity = np.array([0.0, 0.0, -cfg["imu"]["gravity"]])
+        # a yaw rate or body velocity changing by more within one step is not a ground rover's (the step gate's bounds)
+        self.max_change = np.array([cfg["failure"]["step_max_yaw_rate"], *[cfg["failure"]["step_max_speed"]] * 2])
         self.imu_prev: tuple | None = None                       # (k, mean yaw rate) of the last step
         self.value, self.sigma = 0.0, self.c["prior_sigma"]
         self.td0 = 0.0
@@ -228,6 +230,8 @@ class TimeOffset:
         d_rate, dR, dV, dt = imu
         u0 = np.asarray(R0.unrotate(np.asarray(v0, float)))
         du = np.asarray(dR.unrotate(u0 + np.asarray(R0.unrotate(self.gravity * dt)) + dV)) - u0
+        if np.any(np.abs([d_rate, du[0], du[1]]) > self.max_change) or not np.all(np.isfinite(du)):
+            return None
         x = np.array([d_rate, du[0] / dt, du[1] / dt])                    # rad/s, m/s^2
         sigma = np.array([self.gyro_density * np.sqrt(2.0 / dt), *[self.acc_density / np.sqrt(dt)] * 2])
         model = noise.noise() if isinstance(noise, gtsam.noiseModel.Robust) else noise
@@ -259,6 +263,15 @@ class TimeOffset:
         r = WheelRecord(k, measure, self.td0, z, plain.noiseModel(), g, imu)
         self.pending.append((s.graph.size(), r))
         return self._factor(r)
+
+    def imu_rejected(self, s) -> None:
+        """The step gate rejected step s's IMU interval (after its wheel factor was made): that factor becomes the
+        plain one, and the next step's yaw rate change is not taken against this interval's."""
+        self.imu_prev = None
+        for pos, r in self.pending:
+            if r.k == s.k and r.g is not None:
+                r.g = None
+                s.graph.replace(pos, self._factor(r))
 
     def probe(self, k: int, values: gtsam.Values) -> None:
         """Complete a probe (X(k-1), X(k) inserted) for the shifted factor's residual at insertion."""
