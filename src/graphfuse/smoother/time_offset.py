@@ -246,8 +246,8 @@ class TimeOffset:
         return g
 
     def wrap(self, s, plain: gtsam.BetweenFactorPose3, measure=None):
-        """The wheel factor of step s with td when X(k-2) is in the segment, else the plain one (the caller adds
-        it to s.graph next). `measure(td0)` rebuilds the step's plain factor from the data shifted by td0."""
+        """The wheel factor of step s: with td where its twist changes (`regressor`), else the plain one (the caller
+        adds it to s.graph next). `measure(td0)` rebuilds the step's plain factor from the data shifted by td0."""
         k = s.k
         imu = self.imu_step(s)
         z = plain.measured()
@@ -269,9 +269,10 @@ class TimeOffset:
         plain one, and the next step's yaw rate change is not taken against this interval's."""
         self.imu_prev = None
         for pos, r in self.pending:
-            if r.k == s.k and r.g is not None:
-                r.g = None
-                s.graph.replace(pos, self._factor(r))
+            if r.k == s.k:
+                had, r.g, r.imu = r.g is not None, None, None      # batch takes g later from r.imu: not this one
+                if had:
+                    s.graph.replace(pos, self._factor(r))
 
     def probe(self, k: int, values: gtsam.Values) -> None:
         """Complete a probe (X(k-1), X(k) inserted) for the shifted factor's residual at insertion."""
