@@ -62,7 +62,9 @@ def main(argv=None) -> int:
         path = ROOT / "scenarios" / f"{scen}.toml"
         sc = load_scenario(path)
         opts = dict(options)
-        if a.noise_free:        # the messages then claim no noise: tell the estimator the scenario's densities
+        # The messages then claim no noise: tell the estimator the scenario's densities, and floor the wheel twist
+        # sigmas (only the encoder ticks are left in them) so the wheels are not taken as exact.
+        if a.noise_free:
             imu = sc["sensors"]["imu"]
             opts = {"imu.gyro_noise_density": imu["gyro_noise_density"],
                     "imu.accel_noise_density": imu["accel_noise_density"],

@@ -35,8 +35,9 @@ once and twice the noise): a parameter multiplying estimated states is biased at
 problem). Its Jacobian also needed every pose relinearized at 3e-4 rad (5-40x the plain smoother's cost). With g as
 data: on loop, -0.4 to -3.6 ms over 5 nominal seeds with a sigma of 1.0 ms (iSAM2), where the old model with the
 same steps left out erred by -1.5 to -4.8 ms on 7 seeds' +100 ms bags; noise-free bags read -0.3 (loop) and -0.6 ms
-(straight_turn_straight; `benchmarks/bench_time_offset.py --noise-free --seeds 1`). What is left (about -2 ms on loop) is g's own noise: the step's IMU noise is in g and in
-the graph's increment of the same step.
+(straight_turn_straight; `benchmarks/bench_time_offset.py --noise-free --seeds 1`). What is left, about -2 ms on
+loop, the noise-free bag does not show; probably (not shown) the step's IMU noise, which is both in g and in the
+graph's increment of the same step.
 
 IMU integration. The preintegration holds each IMU sample until the next (imu.integration = "forward") or takes
 the value between two samples (the default, "midpoint"): the forward hold lags a ramp in rate by half a sample
@@ -163,6 +164,8 @@ class TimeOffset:
         # a yaw rate or body velocity changing by more within one step is not a ground rover's (the step gate's bounds)
         self.max_change = np.array([cfg["failure"]["step_max_yaw_rate"], *[cfg["failure"]["step_max_speed"]] * 2])
         self.imu_prev: tuple | None = None                       # (k, mean yaw rate) of the last step
+        p = self.c["twist_change_p"]
+        self.change_gate = chi2.ppf(1.0 - p, 1) if p > 0 else None    # once: the test runs on every step
         self.value, self.sigma = 0.0, self.c["prior_sigma"]
         self.td0 = 0.0
         self.poses: dict[int, gtsam.Pose3] = {}
@@ -236,9 +239,8 @@ class TimeOffset:
         sigma = np.array([self.gyro_density * np.sqrt(2.0 / dt), *[self.acc_density / np.sqrt(dt)] * 2])
         model = noise.noise() if isinstance(noise, gtsam.noiseModel.Robust) else noise
         keep = np.diag(np.asarray(model.covariance()))[2:5] < 0.25 * LOOSE ** 2     # fused: yaw, x, y
-        p = self.c["twist_change_p"]
-        if p > 0:
-            keep &= np.square(x / sigma) > chi2.ppf(1.0 - p, 1)
+        if self.change_gate is not None:
+            keep &= np.square(x / sigma) > self.change_gate
         if not keep.any():
             return None
         g = np.zeros(6)
